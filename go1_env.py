@@ -1,0 +1,643 @@
+"""The Unitree Go1 in MuJoCo MJX (impl="jax") on the paper's terrains: pure, jittable, vmappable.
+
+    env, params = make_env(EnvConfig(tier=2.5))
+    state = jax.vmap(env.reset, (None, 0))(params, keys)          # one State per robot
+    state = jax.vmap(env.step, (None, 0, 0))(params, state, actions)
+
+Follows the seed paper (Zhang et al. 2024, §2.4-3) on top of legged_gym's definitions
+(../shared/reference/legged_gym_facts.md):
+  - 50 Hz policy, PD control at 250 Hz (5 substeps of 0.004 s): tau = Kp (q* - q) - Kd qdot, clipped
+    to the torque limits, q* = q_default + action_scale * action.
+  - The 235-dim observation in legged_gym's layout and scales: 48 proprioceptive values, then the
+    187-point height scan (17 x 11 points, 0.1 m, yaw-aligned), optional uniform noise.
+  - Forward-speed command drawn per episode from the tier's Table 2 range, vy = 0, yaw rate from a
+    heading controller that holds the spawn heading. `set_command` changes it from outside.
+  - Every reward term of the paper's Table 1 with legged_gym's definitions and weights (times dt),
+    one function per term, each logged as `reward/<term>`.
+  - A fall (trunk touches the terrain, trunk flipped, or trunk within `fall_height` of the ground)
+    terminates; the 10 s limit and leaving the map truncate. Auto-reset re-samples tile, heading
+    and command.
+
+Deviations from the paper are listed in the README ("go1_env.py: implementation details").
+The MJX model and the terrain arrays are an argument (`EnvParams`), not closed over, so a function
+compiled once runs on every terrain seed of the same layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+import terrain as terrain_lib
+from terrain import TerrainConfig, TerrainError
+
+ASSET = Path(__file__).resolve().parent / "assets" / "go1.xml"
+OBS_SIZE = 235
+NUM_ACTIONS = 12
+LEGS = ("FR", "FL", "RR", "RL")
+
+# legged_gym height-scan grid in the base frame (yaw only): x -0.8..0.8, y -0.5..0.5 every 0.1 m,
+# meshgrid(x, y, indexing="ij") flattened x-major: 17 x 11 = 187 points.
+_SCAN_X = np.linspace(-0.8, 0.8, 17)
+_SCAN_Y = np.linspace(-0.5, 0.5, 11)
+SCAN_POINTS = np.stack(np.meshgrid(_SCAN_X, _SCAN_Y, indexing="ij"), -1).reshape(-1, 2)
+
+# the robot's footprint, used to spawn it above the highest ground beneath it
+_FOOTPRINT = np.array([[x, y] for x in (-0.3, 0.0, 0.3) for y in (-0.2, 0.0, 0.2)])
+
+
+class EnvError(ValueError):
+    """Bad environment input; the message is one line that names the valid values."""
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    """Weights of the paper's Table 1 (= legged_gym's defaults). Each term is also multiplied by dt."""
+
+    tracking_lin_vel: float = 1.0
+    """exp(-|v_cmd_xy - v_xy|^2 / sigma), body frame."""
+    tracking_ang_vel: float = 0.5
+    """exp(-(w_cmd_z - w_z)^2 / sigma)."""
+    lin_vel_z: float = -2.0
+    """v_z^2 (body frame)."""
+    ang_vel_xy: float = -0.05
+    """w_x^2 + w_y^2 (body frame)."""
+    torques: float = -1e-5
+    """sum tau^2 (N^2 m^2), torques of the last substep."""
+    dof_acc: float = -2.5e-7
+    """sum ((qdot_prev - qdot) / dt)^2, dt the policy step."""
+    feet_air_time: float = 1.0
+    """sum over feet touching down of (air time - 0.5 s); 0 when the command is below 0.1 m/s."""
+    collision: float = -1.0
+    """number of calves (knee or shin sphere) touching the terrain."""
+    action_rate: float = -0.01
+    """sum (a_prev - a)^2."""
+
+
+TIER_REWARDS = {
+    # The paper (§2.7) weighs stability for the slow experts and speed for the fast ones but does
+    # not give its weights; ours (README, "Per-tier rewards"): the base of Table 1 for 1.5, twice
+    # the body-rotation penalty for 0.5, a stronger pull on speed tracking for 2.5 and 3.5.
+    0.5: RewardScales(ang_vel_xy=-0.1, collision=-2.0),
+    1.5: RewardScales(),
+    2.5: RewardScales(tracking_lin_vel=1.5),
+    3.5: RewardScales(tracking_lin_vel=2.0, tracking_ang_vel=0.75),
+}
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The Go1 environment. SI units: m, s, rad, N m."""
+
+    tier: float = 2.5
+    """Speed tier (m/s): its Table 2 row gives the command range and the train terrain."""
+    terrain: TerrainConfig = field(default_factory=lambda: TerrainConfig(layout="train"))
+    """The map. terrain.layout 'train' builds the tier's training grid (terrain.tier is set to
+    `tier`); 'eval' the paper's 7x7 mixed grid; 'flat' a flat grid."""
+    contacts: Literal["legs", "legs_shins", "feet"] = "legs"
+    """Geoms that touch the terrain: 'legs' = feet + knees + 4 trunk spheres (12 spheres);
+    'legs_shins' adds a mid-calf sphere per leg (16); 'feet' = the 4 feet only (a fall is then seen
+    from the trunk's height and tilt alone)."""
+    kp: float = 20.0
+    """PD stiffness (N m / rad), legged_gym's Go1 value."""
+    kd: float = 0.5
+    """PD damping (N m s / rad)."""
+    action_scale: float = 0.25
+    """q* = q_default + action_scale * action (rad per unit action)."""
+    clip_actions: float = 100.0
+    """Actions are clipped to +-clip_actions (legged_gym)."""
+    ctrl_dt: float = 0.02
+    """Policy period (s): 50 Hz."""
+    sim_dt: float = 0.004
+    """Physics and PD period (s): 250 Hz."""
+    episode_length_s: float = 10.0
+    """Episode time limit (s); reaching it truncates."""
+    command_range: Optional[tuple[float, float]] = None
+    """Forward-speed command range (m/s); None = the tier's Table 2 'random speed command'."""
+    tier_speed_fraction: float = 0.25
+    """Fraction of episodes commanded exactly the tier speed (ours, so that the fast experts see
+    their own speed often; 0 = the paper's plain uniform draw)."""
+    min_command: float = 0.2
+    """Commands with |vx| below this are set to 0 (legged_gym)."""
+    heading_gain: float = 0.5
+    """Yaw-rate command = clip(heading_gain * wrap(heading - yaw), +-max_yaw_rate) (legged_gym)."""
+    max_yaw_rate: float = 1.0
+    """(rad/s)."""
+    random_heading: bool = True
+    """Spawn with a uniform random heading; False = facing +x."""
+    spawn_jitter: float = 0.2
+    """Spawn point uniform within +-spawn_jitter of the tile centre (m)."""
+    spawn_height: float = 0.34
+    """Trunk height above the highest ground under the robot at spawn (m)."""
+    fall_height: float = 0.12
+    """Trunk origin closer than this to the ground under it counts as a fall (m)."""
+    tracking_sigma: float = 0.25
+    """sigma of the tracking rewards (legged_gym)."""
+    air_time_target: float = 0.5
+    """Air time (s) at which feet_air_time pays zero (legged_gym)."""
+    only_positive_rewards: bool = True
+    """Clip the summed step reward at 0 from below (legged_gym)."""
+    rewards: Optional[RewardScales] = None
+    """Reward weights; None = the tier's weights (TIER_REWARDS)."""
+    noise_level: float = 1.0
+    """Scale of legged_gym's uniform observation noise; 0 disables it."""
+    curriculum: bool = True
+    """Train layout only: move a robot one difficulty level up after a well-tracked episode and one
+    down after a fall or a poor one (legged_gym's terrain curriculum)."""
+    max_init_level: int = 2
+    """Train layout: initial levels are drawn from 0..max_init_level."""
+    auto_reset: bool = True
+    """Reset a robot inside `step` when its episode ends. evaluate.py and the selector turn it off
+    and reset on their own schedule."""
+
+    def __post_init__(self):
+        row = terrain_lib.tier_row(self.tier)
+        lo, hi = self.command_range if self.command_range is not None else row.command_range
+        if lo > hi:
+            raise EnvError(f"command_range ({lo}, {hi}): low must not exceed high")
+        n = self.ctrl_dt / self.sim_dt
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise EnvError(f"ctrl_dt {self.ctrl_dt} s must be a whole multiple of sim_dt {self.sim_dt} s")
+        if not 0.0 <= self.tier_speed_fraction <= 1.0:
+            raise EnvError(f"tier_speed_fraction {self.tier_speed_fraction}: must lie in [0, 1]")
+        if self.terrain.layout == "train" and self.terrain.tier != self.tier:
+            object.__setattr__(self, "terrain", dataclasses.replace(self.terrain, tier=self.tier))
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.episode_length_s / self.ctrl_dt))
+
+    @property
+    def commands(self) -> tuple[float, float]:
+        return self.command_range if self.command_range is not None else terrain_lib.tier_row(self.tier).command_range
+
+    @property
+    def reward_scales(self) -> RewardScales:
+        return self.rewards if self.rewards is not None else TIER_REWARDS[terrain_lib.tier_row(self.tier).speed]
+
+
+@struct.dataclass
+class EnvParams:
+    """Arrays the jitted functions take as an argument: the MJX model and the map."""
+
+    model: mjx.Model
+    data0: mjx.Data  # a template Data; reset writes qpos/qvel into it
+    heights: jax.Array  # [nx, ny] terrain heights (m)
+    origin: jax.Array  # [2] world xy of heights[0, 0]
+    bounds: jax.Array  # [4] xmin, xmax, ymin, ymax a robot may reach before it is truncated
+    tile_centers: jax.Array  # [tx, ty, 2]
+    tile_types: jax.Array  # [tx, ty] index into terrain.TERRAIN_TYPES
+
+
+@struct.dataclass
+class State:
+    """One robot. Batch it with vmap."""
+
+    data: mjx.Data
+    obs: jax.Array  # [235] observation for the next action (after an auto-reset: the new episode's)
+    final_obs: jax.Array  # [235] observation at the end of this step, before any reset
+    reward: jax.Array  # [] reward of the last step
+    terminated: jax.Array  # [] bool: the last step ended in a fall
+    truncated: jax.Array  # [] bool: the last step hit the time limit or left the map (and no fall)
+    command: jax.Array  # [3] vx (m/s), vy (m/s), yaw rate (rad/s)
+    heading: jax.Array  # [] heading the robot is asked to hold (rad)
+    last_action: jax.Array  # [12]
+    last_dof_vel: jax.Array  # [12]
+    feet_air_time: jax.Array  # [4] s
+    last_contact: jax.Array  # [4] bool
+    torques: jax.Array  # [12] torques of the last substep (N m)
+    step_count: jax.Array  # [] int: policy steps in this episode
+    tile: jax.Array  # [2] int: spawn tile (in the train layout tile[0] is the difficulty level)
+    spawn_xy: jax.Array  # [2]
+    ep_return: jax.Array  # [] return of the episode so far
+    key: jax.Array
+    metrics: dict  # reward/<term> (weighted, times dt) and episode statistics, see `step`
+
+
+# ----------------------------------------------------------------------------------------------
+# Small maths
+# ----------------------------------------------------------------------------------------------
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """Rotation matrix of a unit quaternion (w, x, y, z); columns are the body axes in world."""
+    w, x, y, z = q
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def yaw_of(q: jax.Array) -> jax.Array:
+    w, x, y, z = q
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def wrap_angle(a: jax.Array) -> jax.Array:
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def yaw_quat(yaw: jax.Array) -> jax.Array:
+    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+
+
+# ----------------------------------------------------------------------------------------------
+# Reward terms: unscaled values, one function each (legged_gym `_reward_*`)
+# ----------------------------------------------------------------------------------------------
+
+def reward_tracking_lin_vel(command, lin_vel, sigma):
+    return jnp.exp(-jnp.sum(jnp.square(command[:2] - lin_vel[:2])) / sigma)
+
+
+def reward_tracking_ang_vel(command, ang_vel, sigma):
+    return jnp.exp(-jnp.square(command[2] - ang_vel[2]) / sigma)
+
+
+def reward_lin_vel_z(lin_vel):
+    return jnp.square(lin_vel[2])
+
+
+def reward_ang_vel_xy(ang_vel):
+    return jnp.sum(jnp.square(ang_vel[:2]))
+
+
+def reward_torques(torques):
+    return jnp.sum(jnp.square(torques))
+
+
+def reward_dof_acc(last_dof_vel, dof_vel, dt):
+    return jnp.sum(jnp.square((last_dof_vel - dof_vel) / dt))
+
+
+def reward_feet_air_time(air_time, first_contact, command, target):
+    """air_time: time in the air including this step; first_contact: feet touching down now."""
+    rew = jnp.sum((air_time - target) * first_contact)
+    return rew * (jnp.linalg.norm(command[:2]) > 0.1)
+
+
+def reward_collision(calf_contact):
+    return jnp.sum(calf_contact.astype(jnp.float32))
+
+
+def reward_action_rate(last_action, action):
+    return jnp.sum(jnp.square(last_action - action))
+
+
+REWARD_TERMS = tuple(f.name for f in dataclasses.fields(RewardScales))
+
+
+def update_air_time(air_time, last_contact, contact, dt):
+    """legged_gym's foot contact filter: returns (air time incl. this step, first contact, new air
+    time, filtered contact). A foot is in contact if it touches now or touched last step."""
+    contact_filt = contact | last_contact
+    first_contact = (air_time > 0.0) & contact_filt
+    air_time = air_time + dt
+    return air_time, first_contact, air_time * ~contact_filt, contact
+
+
+# ----------------------------------------------------------------------------------------------
+# The environment
+# ----------------------------------------------------------------------------------------------
+
+class Go1Env:
+    """Static description of the env (config, ids, constants); all arrays come in `EnvParams`."""
+
+    def __init__(self, cfg: EnvConfig, terrain: terrain_lib.Terrain):
+        self.cfg = cfg
+        self.terrain_shape = terrain.heights.shape
+        self.tiles_shape = terrain.tile_types.shape
+        self.scale = float(terrain.scale)
+        self.mj_model = build_mj_model(cfg, terrain)
+        m = self.mj_model
+        self.trunk_body = m.body("trunk").id
+        self.foot_geoms = np.array([m.geom(f"{leg}_foot").id for leg in LEGS])
+        self.trunk_geoms = np.array([m.geom(n).id for n in ("trunk_fl", "trunk_fr", "trunk_rl", "trunk_rr")])
+        # per leg: the calf's penalised spheres (knee, shin) for the collision term
+        self.calf_geoms = np.array([[m.geom(f"{leg}_knee").id, m.geom(f"{leg}_shin").id] for leg in LEGS])
+        self.default_pose = np.array(m.key("home").qpos[7:], dtype=np.float32)
+        self.torque_limit = np.array(m.actuator_ctrlrange[:, 1], dtype=np.float32)
+        self.lower_limit = np.array(m.jnt_range[1:, 0], dtype=np.float32)
+        self.upper_limit = np.array(m.jnt_range[1:, 1], dtype=np.float32)
+        s = cfg.reward_scales
+        self.reward_weights = {name: getattr(s, name) * cfg.ctrl_dt for name in REWARD_TERMS}
+        # legged_gym noise scales, already multiplied by the observation scales
+        self.noise_vec = np.concatenate([
+            np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05), np.zeros(3),
+            np.full(12, 0.01), np.full(12, 1.5 * 0.05), np.zeros(12), np.full(187, 0.1 * 5.0),
+        ]).astype(np.float32) * cfg.noise_level
+        self.obs_scales = dict(lin_vel=2.0, ang_vel=0.25, dof_vel=0.05, height=5.0)
+        self.command_scale = np.array([2.0, 2.0, 0.25], dtype=np.float32)
+
+    # -- params -------------------------------------------------------------------------------
+    def make_params(self, terrain: terrain_lib.Terrain) -> EnvParams:
+        """EnvParams for a map of this env's layout (any seed): same shapes, same compiled code."""
+        if terrain.heights.shape != self.terrain_shape or terrain.tile_types.shape != self.tiles_shape:
+            raise EnvError(f"terrain of {terrain.heights.shape} vertices / {terrain.tile_types.shape} "
+                           f"tiles does not fit this env's {self.terrain_shape} / {self.tiles_shape}")
+        m = self.mj_model
+        terrain_lib.write_heights(m, terrain)
+        model = mjx.put_model(m, impl="jax")
+        xmin, xmax, ymin, ymax = terrain.extent
+        margin = 1.0
+        return EnvParams(
+            model=model,
+            data0=mjx.make_data(model, impl="jax"),
+            heights=jnp.asarray(terrain.heights),
+            origin=jnp.asarray(terrain.origin, dtype=jnp.float32),
+            bounds=jnp.array([xmin + margin, xmax - margin, ymin + margin, ymax - margin], jnp.float32),
+            tile_centers=jnp.asarray(terrain.tile_centers),
+            tile_types=jnp.asarray(terrain.tile_types),
+        )
+
+    # -- observation --------------------------------------------------------------------------
+    def terrain_height(self, params: EnvParams, xy: jax.Array) -> jax.Array:
+        return terrain_lib.height_at(params.heights, params.origin, self.scale, xy)
+
+    def height_scan(self, params: EnvParams, qpos: jax.Array) -> jax.Array:
+        """legged_gym's scan: clip(base_z - 0.5 - h, -1, 1) at 187 yaw-aligned points, [187]."""
+        yaw = yaw_of(qpos[3:7])
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        pts = jnp.asarray(SCAN_POINTS, jnp.float32)
+        world = qpos[:2] + jnp.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], -1)
+        h = self.terrain_height(params, world)
+        return jnp.clip(qpos[2] - 0.5 - h, -1.0, 1.0)
+
+    def observe(self, params, qpos, qvel, command, last_action, key) -> jax.Array:
+        """The 235-dim observation of legged_gym (§1a of the fact sheet), [235]."""
+        rot = quat_to_mat(qpos[3:7])
+        lin_vel = rot.T @ qvel[:3]  # free joint: linear velocity in world frame
+        ang_vel = qvel[3:6]  # free joint: angular velocity in the body frame
+        gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
+        sc = self.obs_scales
+        obs = jnp.concatenate([
+            lin_vel * sc["lin_vel"],  # [0:3]
+            ang_vel * sc["ang_vel"],  # [3:6]
+            gravity,  # [6:9]
+            command * self.command_scale,  # [9:12]
+            qpos[7:] - self.default_pose,  # [12:24]
+            qvel[6:] * sc["dof_vel"],  # [24:36]
+            last_action,  # [36:48]
+            self.height_scan(params, qpos) * sc["height"],  # [48:235]
+        ])
+        noise = jax.random.uniform(key, obs.shape, minval=-1.0, maxval=1.0) * self.noise_vec
+        return jnp.clip(obs + noise, -100.0, 100.0)
+
+    # -- commands -----------------------------------------------------------------------------
+    def check_command(self, vx: float) -> float:
+        """Validate a forward-speed command set from outside (host side, before jit)."""
+        lo, hi = self.cfg.commands
+        if not lo - 1e-6 <= float(vx) <= hi + 1e-6:
+            raise EnvError(f"command {vx} m/s is outside tier {self.cfg.tier}'s range [{lo}, {hi}] m/s")
+        return float(vx)
+
+    def heading_command(self, heading, qpos):
+        err = wrap_angle(heading - yaw_of(qpos[3:7]))
+        return jnp.clip(self.cfg.heading_gain * err, -self.cfg.max_yaw_rate, self.cfg.max_yaw_rate)
+
+    def set_command(self, state: State, vx: jax.Array) -> State:
+        """Set the forward-speed command (m/s) of a running episode; the observation follows.
+
+        Inside jit the value is not range-checked (use `check_command` on the host)."""
+        command = state.command.at[0].set(vx)
+        obs = state.obs.at[9].set(vx * self.command_scale[0])
+        return state.replace(command=command, obs=obs)
+
+    def sample_command(self, key) -> jax.Array:
+        lo, hi = self.cfg.commands
+        k1, k2 = jax.random.split(key)
+        vx = jax.random.uniform(k1, minval=lo, maxval=hi)
+        vx = jnp.where(jax.random.uniform(k2) < self.cfg.tier_speed_fraction, self.cfg.tier, vx)
+        return jnp.where(jnp.abs(vx) < self.cfg.min_command, 0.0, vx)
+
+    # -- reset --------------------------------------------------------------------------------
+    def sample_start(self, key) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """A random spawn tile (int [2]), heading (rad) and forward command (m/s) for an episode.
+
+        Train layout: the level (tile[0]) is drawn from 0..max_init_level; other layouts: any tile."""
+        k_tile, k_level, k_yaw, k_cmd = jax.random.split(key, 4)
+        tx, ty = self.tiles_shape
+        if self.cfg.terrain.layout == "train":
+            level = jax.random.randint(k_level, (), 0, min(self.cfg.max_init_level, tx - 1) + 1)
+            tile = jnp.array([level, jax.random.randint(k_tile, (), 0, ty)])
+        else:
+            flat = jax.random.randint(k_tile, (), 0, tx * ty)
+            tile = jnp.array([flat // ty, flat % ty])
+        if self.cfg.random_heading:
+            yaw = jax.random.uniform(k_yaw, minval=-jnp.pi, maxval=jnp.pi)
+        else:
+            yaw = jnp.zeros(())
+        return tile, yaw, self.sample_command(k_cmd)
+
+    def reset(self, params: EnvParams, key: jax.Array) -> State:
+        """A fresh episode from `sample_start`."""
+        key, k_start = jax.random.split(key)
+        return self.reset_to(params, key, *self.sample_start(k_start))
+
+    def reset_to(self, params: EnvParams, key, tile, yaw, vx) -> State:
+        """A fresh episode at a given tile (int [2]), heading (rad) and forward command (m/s)."""
+        key, k_xy, k_obs = jax.random.split(key, 3)
+        jitter = jax.random.uniform(k_xy, (2,), minval=-1.0, maxval=1.0) * self.cfg.spawn_jitter
+        xy = params.tile_centers[tile[0], tile[1]] + jitter
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        fp = jnp.asarray(_FOOTPRINT, jnp.float32)
+        under = xy + jnp.stack([c * fp[:, 0] - s * fp[:, 1], s * fp[:, 0] + c * fp[:, 1]], -1)
+        z = jnp.max(self.terrain_height(params, under)) + self.cfg.spawn_height
+        qpos = jnp.concatenate([xy, z[None], yaw_quat(yaw), jnp.asarray(self.default_pose)])
+        qvel = jnp.zeros(params.model.nv)
+        data = params.data0.replace(qpos=qpos, qvel=qvel, ctrl=jnp.zeros(params.model.nu),
+                                    qacc_warmstart=jnp.zeros(params.model.nv), time=jnp.zeros(()))
+        command = jnp.array([vx, 0.0, 0.0])
+        command = command.at[2].set(self.heading_command(yaw, qpos))
+        zeros12 = jnp.zeros(NUM_ACTIONS)
+        obs = self.observe(params, qpos, qvel, command, zeros12, k_obs)
+        metrics = {f"reward/{n}": jnp.zeros(()) for n in REWARD_TERMS}
+        metrics.update(self._episode_metrics_zero())
+        return State(
+            data=data, obs=obs, final_obs=obs, reward=jnp.zeros(()),
+            terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool),
+            command=command, heading=jnp.asarray(yaw, jnp.float32), last_action=zeros12,
+            last_dof_vel=zeros12, feet_air_time=jnp.zeros(4), last_contact=jnp.zeros(4, bool),
+            torques=zeros12, step_count=jnp.zeros((), jnp.int32), tile=tile.astype(jnp.int32),
+            spawn_xy=xy, ep_return=jnp.zeros(()), key=key, metrics=metrics,
+        )
+
+    @staticmethod
+    def _episode_metrics_zero():
+        z = jnp.zeros(())
+        return {"episode/done": z, "episode/return": z, "episode/length": z, "episode/fell": z,
+                "episode/level": z, "speed/forward": z, "speed/command": z}
+
+    def reset_where(self, params: EnvParams, state: State, mask: jax.Array) -> State:
+        """Reset the episode if mask (a [] bool); the train layout's curriculum moves the level."""
+        key, k_start, k_new, k_level = jax.random.split(state.key, 4)
+        tile, yaw, vx = self.sample_start(k_start)
+        if self.cfg.terrain.layout == "train" and self.cfg.curriculum:
+            tile = self._next_tile(state, tile[1], k_level)
+        fresh = self.reset_to(params, k_new, tile, yaw, vx)
+        fresh = fresh.replace(metrics=state.metrics)  # keep this step's metrics for logging
+        out = jax.tree.map(lambda a, b: jnp.where(mask, a, b), fresh, state)
+        # the flags, reward and final observation describe the step that just ended
+        return out.replace(key=key, final_obs=state.final_obs, reward=state.reward,
+                           terminated=state.terminated, truncated=state.truncated)
+
+    def _next_tile(self, state: State, column, k_lvl) -> jax.Array:
+        """legged_gym-style curriculum: up after a long walk, down after a fall or a short one."""
+        tx, ty = self.tiles_shape
+        level = state.tile[0]
+        dist = jnp.linalg.norm(state.data.qpos[:2] - state.spawn_xy)
+        expected = jnp.abs(state.command[0]) * self.cfg.episode_length_s
+        moving = jnp.abs(state.command[0]) >= 0.3
+        fell = state.terminated
+        up = moving & ~fell & (dist > jnp.minimum(0.8 * expected, self.cfg.terrain.tile_size / 2))
+        down = fell | (moving & (dist < 0.4 * expected))
+        level = level + up.astype(jnp.int32) - (down & ~up).astype(jnp.int32)
+        # robots that solve the top level go back to a random level (legged_gym)
+        level = jnp.where(level >= tx, jax.random.randint(k_lvl, (), 0, tx), jnp.maximum(level, 0))
+        return jnp.array([level, column], jnp.int32)
+
+    # -- step ---------------------------------------------------------------------------------
+    def pd_torque(self, target, qpos, qvel) -> jax.Array:
+        """tau = Kp (q* - q) - Kd qdot, clipped to the torque limits (legged_gym _compute_torques)."""
+        tau = self.cfg.kp * (target - qpos[7:]) - self.cfg.kd * qvel[6:]
+        return jnp.clip(tau, -self.torque_limit, self.torque_limit)
+
+    def geom_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
+        """Whether each geom of `geoms` (any shape) touches the terrain (penetration < 0)."""
+        contact = data._impl.contact  # MJX-JAX keeps its contacts here (Warp would not)
+        touching = contact.dist < 0.0  # [ncon]
+        ids = jnp.asarray(geoms.reshape(-1))
+        hit = (contact.geom[:, :, None] == ids[None, None, :]).any(axis=1) & touching[:, None]
+        return hit.any(axis=0).reshape(geoms.shape)
+
+    def step(self, params: EnvParams, state: State, action: jax.Array) -> State:
+        """One 0.02 s policy step: 5 PD substeps of physics, then observation, reward, done."""
+        cfg = self.cfg
+        action = jnp.clip(action, -cfg.clip_actions, cfg.clip_actions)
+        target = jnp.asarray(self.default_pose) + cfg.action_scale * action
+
+        def substep(data, _):
+            tau = self.pd_torque(target, data.qpos, data.qvel)
+            return mjx.step(params.model, data.replace(ctrl=tau)), None
+
+        data, _ = jax.lax.scan(substep, state.data, None, length=cfg.n_substeps)
+        tau = data.ctrl  # the torques of the last substep
+        qpos, qvel = data.qpos, data.qvel
+        rot = quat_to_mat(qpos[3:7])
+        lin_vel, ang_vel = rot.T @ qvel[:3], qvel[3:6]
+
+        foot_contact = self.geom_contacts(data, self.foot_geoms)
+        calf_contact = self.geom_contacts(data, self.calf_geoms).any(axis=-1)
+        trunk_contact = self.geom_contacts(data, self.trunk_geoms).any()
+        air_time_now, first_contact, air_time, last_contact = update_air_time(
+            state.feet_air_time, state.last_contact, foot_contact, cfg.ctrl_dt)
+
+        # heading controller: the yaw-rate command for this step (legged_gym computes it before
+        # the reward, after physics)
+        command = state.command.at[2].set(self.heading_command(state.heading, qpos))
+        terms = {
+            "tracking_lin_vel": reward_tracking_lin_vel(command, lin_vel, cfg.tracking_sigma),
+            "tracking_ang_vel": reward_tracking_ang_vel(command, ang_vel, cfg.tracking_sigma),
+            "lin_vel_z": reward_lin_vel_z(lin_vel),
+            "ang_vel_xy": reward_ang_vel_xy(ang_vel),
+            "torques": reward_torques(tau),
+            "dof_acc": reward_dof_acc(state.last_dof_vel, qvel[6:], cfg.ctrl_dt),
+            "feet_air_time": reward_feet_air_time(air_time_now, first_contact, command, cfg.air_time_target),
+            "collision": reward_collision(calf_contact),
+            "action_rate": reward_action_rate(state.last_action, action),
+        }
+        weighted = {n: v * self.reward_weights[n] for n, v in terms.items()}
+        reward = sum(weighted.values())
+        if cfg.only_positive_rewards:
+            reward = jnp.maximum(reward, 0.0)
+
+        ground = self.terrain_height(params, qpos[None, :2])[0]
+        up_z = rot[2, 2]
+        terminated = trunk_contact | (up_z < 0.0) | (qpos[2] - ground < cfg.fall_height)
+        step_count = state.step_count + 1
+        b = params.bounds
+        off_map = (qpos[0] < b[0]) | (qpos[0] > b[1]) | (qpos[1] < b[2]) | (qpos[1] > b[3])
+        truncated = ~terminated & ((step_count >= cfg.max_steps) | off_map)
+        done = terminated | truncated
+
+        key, k_obs = jax.random.split(state.key)
+        obs = self.observe(params, qpos, qvel, command, action, k_obs)
+        ep_return = state.ep_return + reward
+        metrics = {f"reward/{n}": v for n, v in weighted.items()}
+        metrics.update({
+            "episode/done": done.astype(jnp.float32),
+            "episode/return": ep_return,  # meaningful where episode/done
+            "episode/length": step_count.astype(jnp.float32),
+            "episode/fell": terminated.astype(jnp.float32),
+            "episode/level": state.tile[0].astype(jnp.float32),
+            "speed/forward": lin_vel[0],
+            "speed/command": command[0],
+        })
+        state = state.replace(
+            data=data, obs=obs, final_obs=obs, reward=reward, terminated=terminated,
+            truncated=truncated, command=command, last_action=action, last_dof_vel=qvel[6:],
+            feet_air_time=air_time, last_contact=last_contact, torques=tau, step_count=step_count,
+            ep_return=ep_return, key=key, metrics=metrics,
+        )
+        if cfg.auto_reset:
+            state = self.reset_where(params, state, done)
+        return state
+
+
+# ----------------------------------------------------------------------------------------------
+# Model building
+# ----------------------------------------------------------------------------------------------
+
+CONTACT_GEOMS = {
+    "feet": ("foot",),
+    "legs": ("foot", "knee", "trunk"),
+    "legs_shins": ("foot", "knee", "shin", "trunk"),
+}
+
+
+def build_mj_model(cfg: EnvConfig, terrain: terrain_lib.Terrain) -> mujoco.MjModel:
+    """assets/go1.xml + the terrain heightfield, with only `cfg.contacts` geoms colliding."""
+    spec = mujoco.MjSpec.from_file(str(ASSET))
+    spec.option.timestep = cfg.sim_dt
+    active = CONTACT_GEOMS[cfg.contacts]
+    for geom in spec.geoms:
+        if geom.conaffinity and not any(geom.name.endswith(part) or geom.name.startswith(part)
+                                        for part in active):
+            geom.contype, geom.conaffinity = 0, 0
+    terrain_lib.add_heightfield(spec, terrain)
+    model = spec.compile()
+    terrain_lib.write_heights(model, terrain)
+    return model
+
+
+def make_env(cfg: EnvConfig, seed: Optional[int] = None) -> tuple[Go1Env, EnvParams]:
+    """The env and the params of its map (cfg.terrain, or cfg.terrain with another seed)."""
+    tcfg = cfg.terrain if seed is None else dataclasses.replace(cfg.terrain, seed=seed)
+    terrain = terrain_lib.make_terrain(tcfg)
+    env = Go1Env(cfg, terrain)
+    return env, env.make_params(terrain)
+
+
+def random_rollout(env: Go1Env, params: EnvParams, num_envs: int, steps: int, key) -> State:
+    """Random actions for `steps` steps on `num_envs` robots: a smoke test and a benchmark body."""
+    k_reset, k_act = jax.random.split(key)
+    state = jax.vmap(env.reset, (None, 0))(params, jax.random.split(k_reset, num_envs))
+
+    def body(state, k):
+        a = jax.random.normal(k, (num_envs, NUM_ACTIONS))
+        return jax.vmap(env.step, (None, 0, 0))(params, state, a), None
+
+    state, _ = jax.lax.scan(body, state, jax.random.split(k_act, steps))
+    return state
