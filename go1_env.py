@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import tyro
 from flax import struct
 from mujoco import mjx
 
@@ -98,8 +99,9 @@ TIER_REWARDS = {
 class EnvConfig:
     """The Go1 environment. SI units: m, s, rad, N m."""
 
-    tier: float = 2.5
-    """Speed tier (m/s): its Table 2 row gives the command range and the train terrain."""
+    tier: tyro.conf.Suppress[float] = 2.5
+    """Speed tier (m/s): its Table 2 row gives the command range and the train terrain. Scripts set
+    it (ppo_expert.py from --speed), so it is not a command-line flag."""
     terrain: TerrainConfig = field(default_factory=lambda: TerrainConfig(layout="train"))
     """The map. terrain.layout 'train' builds the tier's training grid (terrain.tier is set to
     `tier`); 'eval' the paper's 7x7 mixed grid; 'flat' a flat grid."""
@@ -620,6 +622,31 @@ def build_mj_model(cfg: EnvConfig, terrain: terrain_lib.Terrain) -> mujoco.MjMod
     model = spec.compile()
     terrain_lib.write_heights(model, terrain)
     return model
+
+
+# The parts of a batch of States that a resumed run needs: every mjx.Data field that `mjx.step`
+# reads before it recomputes it, and the env's own bookkeeping. The rest of mjx.Data is rebuilt.
+_DATA_FIELDS = ("qpos", "qvel", "qacc_warmstart", "ctrl", "time")
+_STATE_FIELDS = ("obs", "final_obs", "reward", "terminated", "truncated", "command", "heading",
+                 "last_action", "last_dof_vel", "feet_air_time", "last_contact", "torques",
+                 "step_count", "tile", "spawn_xy", "ep_return", "key")
+
+
+def compact_state(state: State) -> dict:
+    """A State (batched or not) as a small dict of arrays, for checkpoints."""
+    out = {f"data.{f}": getattr(state.data, f) for f in _DATA_FIELDS}
+    out.update({f: getattr(state, f) for f in _STATE_FIELDS})
+    return out
+
+
+def expand_state(params: EnvParams, compact: dict) -> State:
+    """Inverse of `compact_state` for a batch: the next `step` gives the same result."""
+    n = compact["obs"].shape[0]
+    data = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params.data0)
+    data = data.replace(**{f: jnp.asarray(compact[f"data.{f}"]) for f in _DATA_FIELDS})
+    metrics = {f"reward/{t}": jnp.zeros(n) for t in REWARD_TERMS}
+    metrics.update({k: jnp.zeros(n) for k in Go1Env._episode_metrics_zero()})
+    return State(data=data, metrics=metrics, **{f: jnp.asarray(compact[f]) for f in _STATE_FIELDS})
 
 
 def make_env(cfg: EnvConfig, seed: Optional[int] = None) -> tuple[Go1Env, EnvParams]:

@@ -1,0 +1,125 @@
+"""Throughput of the Go1 env on the paper's 7x7 terrain: one table, for the GPU machine.
+
+    JAX_DEFAULT_MATMUL_PRECISION=highest python bench/bench_env.py
+    python bench/bench_env.py --contacts legs --envs 64 --steps 10     # a quick look on a CPU
+
+For each collision set and batch size it measures
+  - env steps/s: `Go1Env.step` (5 PD substeps, observation with the height scan, rewards,
+    termination, auto-reset) with random actions, vmapped and scanned for --steps policy steps;
+  - the physics floor: the same model, terrain and batch, only the 5 PD substeps of `mjx.step`
+    per policy step (no observation, reward or reset), in policy steps/s;
+  - compile time of the env program, and its device memory from XLA's memory analysis
+    (arguments + outputs + temporaries).
+Timings are the median of --repeats calls after one warm-up call, each ended by block_until_ready.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import go1_env  # noqa: E402
+from go1_env import EnvConfig, NUM_ACTIONS  # noqa: E402
+from terrain import TerrainConfig  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Args:
+    contacts: tuple[str, ...] = ("legs", "feet", "legs_shins")
+    """Collision sets to measure (go1_env.CONTACT_GEOMS)."""
+    envs: tuple[int, ...] = (1024, 4096, 8192, 16384)
+    """Batch sizes for the first collision set; the others run at --other-envs only."""
+    other_envs: int = 8192
+    """Batch size for the collision sets after the first."""
+    steps: int = 50
+    """Policy steps per timed call."""
+    repeats: int = 2
+    """Timed calls per measurement (after one warm-up)."""
+
+
+def time_call(fn, *args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def bench_one(contacts: str, n: int, steps: int, repeats: int) -> dict:
+    cfg = EnvConfig(tier=2.5, contacts=contacts, terrain=TerrainConfig(layout="eval", seed=0))
+    env, params = go1_env.make_env(cfg)
+    state = jax.jit(jax.vmap(env.reset, (None, 0)))(params, jax.random.split(jax.random.PRNGKey(0), n))
+    step = jax.vmap(env.step, (None, 0, 0))
+
+    def env_run(params, state, key):
+        def body(state, k):
+            return step(params, state, jax.random.normal(k, (n, NUM_ACTIONS))), None
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    def physics_run(params, data, key):
+        def substeps(data, target):
+            def sub(d, _):
+                tau = env.pd_torque(target, d.qpos, d.qvel)
+                return mjx.step(params.model, d.replace(ctrl=tau)), None
+            return jax.lax.scan(sub, data, None, length=cfg.n_substeps)[0]
+
+        def body(data, k):
+            target = env.default_pose + cfg.action_scale * jax.random.normal(k, (n, NUM_ACTIONS))
+            return jax.vmap(substeps)(data, target), None
+        data, _ = jax.lax.scan(body, data, jax.random.split(key, steps))
+        return data
+
+    key = jax.random.PRNGKey(1)
+    t = time.perf_counter()
+    env_c = jax.jit(env_run).lower(params, state, key).compile()
+    compile_s = time.perf_counter() - t
+    mem = env_c.memory_analysis()
+    mem_gib = None
+    if mem is not None:
+        mem_gib = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes) / 2**30
+    env_s = time_call(env_c, params, state, key, repeats=repeats)
+    phys_c = jax.jit(physics_run).lower(params, state.data, key).compile()
+    phys_s = time_call(phys_c, params, state.data, key, repeats=repeats)
+    ncon = int(params.data0._impl.contact.dist.shape[0])
+    return dict(contacts=contacts, envs=n, slots=ncon, env_sps=n * steps / env_s,
+                phys_sps=n * steps / phys_s, compile_s=compile_s, mem_gib=mem_gib)
+
+
+def main(args: Args) -> None:
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, "
+          f"matmul precision {jax.config.jax_default_matmul_precision}", flush=True)
+    rows = []
+    for i, contacts in enumerate(args.contacts):
+        for n in (args.envs if i == 0 else (args.other_envs,)):
+            r = bench_one(contacts, n, args.steps, args.repeats)
+            rows.append(r)
+            print(f"  {contacts:10s} {n:6d} envs: env {r['env_sps']:>10,.0f} steps/s, physics "
+                  f"{r['phys_sps']:>10,.0f}, compile {r['compile_s']:.1f} s", flush=True)
+    print(f"\n| collision set | contact slots | envs | env steps/s | physics floor (policy steps/s) | "
+          f"env / floor | env compile (s) | env memory (GiB) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        mem = f"{r['mem_gib']:.2f}" if r["mem_gib"] is not None else "n/a"
+        print(f"| {r['contacts']} | {r['slots']} | {r['envs']:,} | {r['env_sps']:,.0f} | {r['phys_sps']:,.0f} | "
+              f"{r['env_sps'] / r['phys_sps']:.2f} | {r['compile_s']:.1f} | {mem} |")
+    print(f"\n{dev.device_kind}, {args.steps} policy steps per call (5 physics substeps each), "
+          f"median of {args.repeats} calls after a warm-up, random actions, eval layout seed 0.")
+
+
+if __name__ == "__main__":
+    import tyro
+
+    main(tyro.cli(Args))
