@@ -25,6 +25,7 @@ compiled once runs on every terrain seed of the same layout.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -349,7 +350,7 @@ class Go1Env:
         if terrain.heights.shape != self.terrain_shape or terrain.tile_types.shape != self.tiles_shape:
             raise EnvError(f"terrain of {terrain.heights.shape} vertices / {terrain.tile_types.shape} "
                            f"tiles does not fit this env's {self.terrain_shape} / {self.tiles_shape}")
-        m = self.mj_model
+        m = copy.copy(self.mj_model)  # leave the env's own model (the map it was built with) alone
         terrain_lib.write_heights(m, terrain)
         model = mjx.put_model(m, impl="jax")
         xmin, xmax, ymin, ymax = terrain.extent

@@ -40,6 +40,8 @@ class Args:
     """Batch sizes for the first collision set; the others run at --other-envs only."""
     other_envs: int = 8192
     """Batch size for the collision sets after the first."""
+    physics_envs: tuple[int, ...] = (8192,)
+    """Batch sizes at which the physics floor is measured too (each is one more compile)."""
     steps: int = 50
     """Policy steps per timed call."""
     repeats: int = 2
@@ -56,7 +58,7 @@ def time_call(fn, *args, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_one(contacts: str, n: int, steps: int, repeats: int) -> dict:
+def bench_one(contacts: str, n: int, steps: int, repeats: int, physics: bool) -> dict:
     cfg = EnvConfig(tier=2.5, contacts=contacts, terrain=TerrainConfig(layout="eval", seed=0))
     env, params = go1_env.make_env(cfg)
     state = jax.jit(jax.vmap(env.reset, (None, 0)))(params, jax.random.split(jax.random.PRNGKey(0), n))
@@ -90,11 +92,13 @@ def bench_one(contacts: str, n: int, steps: int, repeats: int) -> dict:
     if mem is not None:
         mem_gib = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes) / 2**30
     env_s = time_call(env_c, params, state, key, repeats=repeats)
-    phys_c = jax.jit(physics_run).lower(params, state.data, key).compile()
-    phys_s = time_call(phys_c, params, state.data, key, repeats=repeats)
+    phys_s = None
+    if physics:
+        phys_c = jax.jit(physics_run).lower(params, state.data, key).compile()
+        phys_s = time_call(phys_c, params, state.data, key, repeats=repeats)
     ncon = int(params.data0._impl.contact.dist.shape[0])
     return dict(contacts=contacts, envs=n, slots=ncon, env_sps=n * steps / env_s,
-                phys_sps=n * steps / phys_s, compile_s=compile_s, mem_gib=mem_gib)
+                phys_sps=n * steps / phys_s if phys_s else None, compile_s=compile_s, mem_gib=mem_gib)
 
 
 def main(args: Args) -> None:
@@ -104,17 +108,19 @@ def main(args: Args) -> None:
     rows = []
     for i, contacts in enumerate(args.contacts):
         for n in (args.envs if i == 0 else (args.other_envs,)):
-            r = bench_one(contacts, n, args.steps, args.repeats)
+            r = bench_one(contacts, n, args.steps, args.repeats, n in args.physics_envs)
             rows.append(r)
             print(f"  {contacts:10s} {n:6d} envs: env {r['env_sps']:>10,.0f} steps/s, physics "
-                  f"{r['phys_sps']:>10,.0f}, compile {r['compile_s']:.1f} s", flush=True)
+                  f"{r['phys_sps'] or 0:>10,.0f}, compile {r['compile_s']:.1f} s", flush=True)
     print(f"\n| collision set | contact slots | envs | env steps/s | physics floor (policy steps/s) | "
           f"env / floor | env compile (s) | env memory (GiB) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         mem = f"{r['mem_gib']:.2f}" if r["mem_gib"] is not None else "n/a"
-        print(f"| {r['contacts']} | {r['slots']} | {r['envs']:,} | {r['env_sps']:,.0f} | {r['phys_sps']:,.0f} | "
-              f"{r['env_sps'] / r['phys_sps']:.2f} | {r['compile_s']:.1f} | {mem} |")
+        phys = f"{r['phys_sps']:,.0f}" if r["phys_sps"] else "-"
+        ratio = f"{r['env_sps'] / r['phys_sps']:.2f}" if r["phys_sps"] else "-"
+        print(f"| {r['contacts']} | {r['slots']} | {r['envs']:,} | {r['env_sps']:,.0f} | {phys} | "
+              f"{ratio} | {r['compile_s']:.1f} | {mem} |")
     print(f"\n{dev.device_kind}, {args.steps} policy steps per call (5 physics substeps each), "
           f"median of {args.repeats} calls after a warm-up, random actions, eval layout seed 0.")
 
