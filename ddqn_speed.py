@@ -110,7 +110,7 @@ class Args:
     report_episodes: int = 512
     """Greedy episodes on the training maps after training, for the chosen-speed report."""
     env: EnvConfig = field(default_factory=lambda: EnvConfig(
-        tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False))
+        tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False, command_curriculum=False))
     """The environment: the paper's 7x7 mixed layout (its seed comes from --terrain-seed)."""
 
     def __post_init__(self):
@@ -609,7 +609,8 @@ def train(args: Args) -> Path:
     last_ckpt, first = time.time(), True
     total_choices = np.zeros((len(TERRAIN_TYPES), len(TIERS)))
     it = start
-    while it < n_iters:
+    stop = ppo_expert.install_stop_handler()
+    while it < n_iters and not stop:
         t = time.time()
         new_ts, metrics = train_chunk(ts, env_params, experts)
         metrics = jax.device_get(metrics)
@@ -648,7 +649,7 @@ def train(args: Args) -> Path:
               f"falls {r['episode/fall_rate']:.3f} | td {r['losses/td_loss']:.4f} | SPS {sps:,.0f} | "
               f"ETA {ppo_expert._fmt_eta(eta)}", flush=True)
         wall = wall_before + time.time() - t0
-        if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters:
+        if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters or stop:
             save_checkpoint(ckpt, args, ts, files, env_steps, wall)
             last_ckpt = time.time()
     ppo_expert.plot_curve(csv_path, out / "curve.png",

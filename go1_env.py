@@ -127,8 +127,14 @@ class EnvConfig:
     command_range: Optional[tuple[float, float]] = None
     """Forward-speed command range (m/s); None = the tier's Table 2 'random speed command'."""
     tier_speed_fraction: float = 0.25
-    """Fraction of episodes commanded exactly the tier speed (ours, so that the fast experts see
-    their own speed often; 0 = the paper's plain uniform draw)."""
+    """Fraction of episodes commanded exactly the tier speed (or the curriculum's current top, if
+    lower): ours, so that the fast experts see their own speed often; 0 = a plain uniform draw."""
+    command_curriculum: bool = True
+    """Start the command range at [max(low, -1), min(high, curriculum_start)] and let the trainer
+    widen its top by 0.5 m/s whenever the robots track well (legged_gym's command curriculum):
+    with sigma 0.25, a robot commanded 3 m/s from rest sees no tracking gradient."""
+    curriculum_start: float = 1.0
+    """Initial top of the command range under the command curriculum (m/s)."""
     min_command: float = 0.2
     """Commands with |vx| below this are set to 0 (legged_gym)."""
     heading_gain: float = 0.5
@@ -203,6 +209,7 @@ class EnvParams:
     bounds: jax.Array  # [4] xmin, xmax, ymin, ymax a robot may reach before it is truncated
     tile_centers: jax.Array  # [tx, ty, 2]
     tile_types: jax.Array  # [tx, ty] index into terrain.TERRAIN_TYPES
+    command_range: jax.Array  # [2] forward-speed command range new episodes draw from (m/s)
 
 
 @struct.dataclass
@@ -363,7 +370,14 @@ class Go1Env:
             bounds=jnp.array([xmin + margin, xmax - margin, ymin + margin, ymax - margin], jnp.float32),
             tile_centers=jnp.asarray(terrain.tile_centers),
             tile_types=jnp.asarray(terrain.tile_types),
+            command_range=jnp.asarray(self.initial_command_range(), jnp.float32),
         )
+
+    def initial_command_range(self) -> tuple[float, float]:
+        lo, hi = self.cfg.commands
+        if self.cfg.command_curriculum:
+            return max(lo, -1.0), min(hi, self.cfg.curriculum_start)
+        return lo, hi
 
     # -- observation --------------------------------------------------------------------------
     def terrain_height(self, params: EnvParams, xy: jax.Array) -> jax.Array:
@@ -418,15 +432,16 @@ class Go1Env:
         obs = state.obs.at[9].set(vx * self.command_scale[0])
         return state.replace(command=command, obs=obs)
 
-    def sample_command(self, key) -> jax.Array:
-        lo, hi = self.cfg.commands
+    def sample_command(self, params: EnvParams, key) -> jax.Array:
+        lo, hi = params.command_range[0], params.command_range[1]
         k1, k2 = jax.random.split(key)
         vx = jax.random.uniform(k1, minval=lo, maxval=hi)
-        vx = jnp.where(jax.random.uniform(k2) < self.cfg.tier_speed_fraction, self.cfg.tier, vx)
+        top = jnp.minimum(self.cfg.tier, hi)
+        vx = jnp.where(jax.random.uniform(k2) < self.cfg.tier_speed_fraction, top, vx)
         return jnp.where(jnp.abs(vx) < self.cfg.min_command, 0.0, vx)
 
     # -- reset --------------------------------------------------------------------------------
-    def sample_start(self, key) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def sample_start(self, params: EnvParams, key) -> tuple[jax.Array, jax.Array, jax.Array]:
         """A random spawn tile (int [2]), heading (rad) and forward command (m/s) for an episode.
 
         Train layout: the level (tile[0]) is drawn from 0..max_init_level; other layouts: any tile."""
@@ -442,12 +457,12 @@ class Go1Env:
             yaw = jax.random.uniform(k_yaw, minval=-jnp.pi, maxval=jnp.pi)
         else:
             yaw = jnp.zeros(())
-        return tile, yaw, self.sample_command(k_cmd)
+        return tile, yaw, self.sample_command(params, k_cmd)
 
     def reset(self, params: EnvParams, key: jax.Array) -> State:
         """A fresh episode from `sample_start`."""
         key, k_start = jax.random.split(key)
-        return self.reset_to(params, key, *self.sample_start(k_start))
+        return self.reset_to(params, key, *self.sample_start(params, k_start))
 
     def reset_to(self, params: EnvParams, key, tile, yaw, vx) -> State:
         """A fresh episode at a given tile (int [2]), heading (rad) and forward command (m/s)."""
@@ -486,7 +501,7 @@ class Go1Env:
     def reset_where(self, params: EnvParams, state: State, mask: jax.Array) -> State:
         """Reset the episode if mask (a [] bool); the train layout's curriculum moves the level."""
         key, k_start, k_new, k_level = jax.random.split(state.key, 4)
-        tile, yaw, vx = self.sample_start(k_start)
+        tile, yaw, vx = self.sample_start(params, k_start)
         if self.cfg.terrain.layout == "train" and self.cfg.curriculum:
             tile = self._next_tile(state, tile[1], k_level)
         fresh = self.reset_to(params, k_new, tile, yaw, vx)

@@ -140,6 +140,7 @@ class TrainState:
     opt_state: optax.OptState
     normalizer: Normalizer
     lr: jax.Array  # [] current learning rate
+    command_range: jax.Array  # [2] forward-speed commands of new episodes (command curriculum)
     env_state: go1_env.State  # [num_envs] robots
     key: jax.Array
     iteration: jax.Array  # [] int
@@ -247,6 +248,13 @@ def value_loss_fn(value, value_old, returns, clip, clip_value: bool = True):
     return jnp.mean(jnp.maximum(jnp.square(value - returns), jnp.square(clipped - returns)))
 
 
+def command_curriculum(command_range, tracking, top, threshold=0.8, step=0.5):
+    """legged_gym's command curriculum: widen the top of the range by `step` (up to `top`) when the
+    mean unscaled tracking_lin_vel reward exceeds `threshold`."""
+    hi = jnp.where(tracking > threshold, jnp.minimum(command_range[1] + step, top), command_range[1])
+    return command_range.at[1].set(hi)
+
+
 def adapt_lr(lr, kl, desired_kl):
     """rsl_rl's adaptive schedule: shrink when the update moved too far, grow when too little."""
     lr = jnp.where(kl > 2.0 * desired_kl, jnp.maximum(1e-5, lr / 1.5), lr)
@@ -313,6 +321,7 @@ def save_checkpoint(path, args: Args, ts: TrainState, env_steps: int, wall_time:
         "opt_state": serialization.to_state_dict(to_numpy(ts.opt_state)),
         "normalizer": serialization.to_state_dict(to_numpy(ts.normalizer)),
         "lr": float(ts.lr),
+        "command_range": np.asarray(ts.command_range),
         "key": np.asarray(ts.key),  # a raw uint32 PRNGKey
     }
     write_blob(path, payload)
@@ -397,12 +406,12 @@ def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
         params = {
             "actor": actor.init(k_actor, dummy)["params"],
             "critic": critic.init(k_critic, dummy)["params"],
-            "log_std": jnp.full(NUM_ACTIONS, jnp.log(args.init_noise_std)),
+            "log_std": jnp.full(NUM_ACTIONS, np.log(args.init_noise_std), jnp.float32),
         }
         env_state = shard_envs(reset(env_params, jax.random.split(k_env, args.num_envs)))
         return TrainState(params=params, opt_state=optimizer.init(params), normalizer=normalizer_init(),
-                          lr=jnp.asarray(args.learning_rate), env_state=env_state, key=key,
-                          iteration=jnp.zeros((), jnp.int32))
+                          lr=jnp.asarray(args.learning_rate, jnp.float32), command_range=env_params.command_range,
+                          env_state=env_state, key=key, iteration=jnp.zeros((), jnp.int32))
 
     def act(params, norm, obs, key):
         obs_n = normalize(norm, obs)
@@ -485,9 +494,20 @@ def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
         ts = ts.replace(params=params, opt_state=opt_state, lr=lr, normalizer=norm, key=key)
         return ts, info
 
+    tier_hi = env.cfg.commands[1]
+    curriculum_period = max(1, math.ceil(env.cfg.max_steps / args.num_steps))
+    track_weight = env.reward_weights["tracking_lin_vel"]
+
     def iteration(ts: TrainState, env_params):
-        ts, traj, env_metrics = rollout(ts, env_params)
+        ts, traj, env_metrics = rollout(ts, env_params.replace(command_range=ts.command_range))
         ts, info = update(ts, traj)
+        if env.cfg.command_curriculum:
+            # judged once per episode length, as legged_gym does, so that the robots have met
+            # the commands of the last widening before the next one
+            widened = command_curriculum(ts.command_range, env_metrics["reward/tracking_lin_vel"].mean() / track_weight,
+                                         tier_hi)
+            due = (ts.iteration + 1) % curriculum_period == 0
+            ts = ts.replace(command_range=jnp.where(due, widened, ts.command_range))
         done = env_metrics["episode/done"]
         n_done = done.sum()
         info.update({k: v.mean() for k, v in env_metrics.items() if k.startswith("reward/")})
@@ -500,6 +520,7 @@ def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
             "episode/fall_rate": (env_metrics["episode/fell"] * done).sum() / jnp.maximum(n_done, 1),
             "episode/length": (env_metrics["episode/length"] * done).sum() / jnp.maximum(n_done, 1),
             "curriculum/level": env_metrics["episode/level"].mean(),
+            "curriculum/command_max": ts.command_range[1],
             "speed/forward": env_metrics["speed/forward"].mean(),
             "speed/command": env_metrics["speed/command"].mean(),
             "speed/abs_error": jnp.abs(env_metrics["speed/forward"] - env_metrics["speed/command"]).mean(),
@@ -528,7 +549,8 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env_params, env_s
     norm = serialization.from_state_dict(init_ts.normalizer, payload["normalizer"])
     key = jnp.asarray(payload["key"], dtype=init_ts.key.dtype)
     ts = init_ts.replace(params=jax.tree.map(jnp.asarray, params), opt_state=jax.tree.map(jnp.asarray, opt_state),
-                         normalizer=jax.tree.map(jnp.asarray, norm), lr=jnp.asarray(payload["lr"]),
+                         normalizer=jax.tree.map(jnp.asarray, norm), lr=jnp.asarray(payload["lr"], jnp.float32),
+                         command_range=jnp.asarray(payload["command_range"], jnp.float32),
                          key=key, iteration=jnp.asarray(payload["iteration"], jnp.int32))
     env_file = Path(path).with_name("envstate.msgpack")
     exact = False
@@ -540,6 +562,8 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env_params, env_s
             exact = True
     if not exact:
         print(f"note: no matching {env_file.name} next to {path}; the robots start fresh episodes")
+    # place every leaf as init placed it, so that the jitted chunk sees the same input types
+    ts = jax.device_put(ts, jax.tree.map(lambda x: x.sharding, init_ts))
     return ts, payload
 
 
@@ -558,7 +582,7 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
                        "noise_level": 0.0, "auto_reset": False, "random_heading": layout != "flat",
                        "terrain": TerrainConfig(layout=layout, tier=policy.tier, seed=seed),
-                       "curriculum": False})
+                       "curriculum": False, "command_curriculum": False})
     if layout == "train":
         cfg = dataclasses.replace(cfg, max_init_level=cfg.terrain.train_levels - 1)
     env, env_params = go1_env.make_env(cfg)
@@ -634,6 +658,24 @@ def plot_curve(csv_path: Path, png_path: Path, title: str, column: str = "charts
     plt.close(fig)
 
 
+def install_stop_handler() -> list:
+    """SIGTERM / SIGINT ask the loop to checkpoint after the running chunk and stop (the list
+    becomes non-empty); a second signal stops at once."""
+    import signal
+
+    stop = []
+
+    def handler(signum, frame):
+        if stop:
+            raise KeyboardInterrupt
+        stop.append(signum)
+        print(f"signal {signum}: checkpointing after this chunk, then stopping", flush=True)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
 def _fmt_eta(seconds: float) -> str:
     seconds = int(max(seconds, 0))
     return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
@@ -673,7 +715,8 @@ def train(args: Args) -> Path:
     last_ckpt = time.time()
     compile_s = None
     it = start_iter
-    while it < n_iters:
+    stop = install_stop_handler()
+    while it < n_iters and not stop:
         t_chunk = time.time()
         new_ts, metrics = train_chunk(ts, env_params)
         metrics = jax.device_get(metrics)
@@ -706,9 +749,9 @@ def train(args: Args) -> Path:
         eta = (n_iters - it) * args.batch_size / sps
         print(f"it {it:5d}/{n_iters} | steps {env_steps:>12,} | return {r['charts/episodic_return']:7.3f} | "
               f"vx {r['speed/forward']:5.2f}/{r['speed/command']:5.2f} | falls {r['episode/fall_rate']:.3f} | "
-              f"level {r['curriculum/level']:.2f} | kl {r['losses/approx_kl']:.4f} | lr {r['charts/learning_rate']:.1e} | "
+              f"level {r['curriculum/level']:.2f} | cmd<={r['curriculum/command_max']:.1f} | kl {r['losses/approx_kl']:.4f} | lr {r['charts/learning_rate']:.1e} | "
               f"SPS {sps:>9,.0f} | ETA {_fmt_eta(eta)}", flush=True)
-        if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters:
+        if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters or stop:
             save_checkpoint(ckpt_path, args, ts, env_steps, wall)
             last_ckpt = time.time()
     plot_curve(csv_path, out / "curve.png", f"PPO expert {args.speed} m/s: mean episodic return")
