@@ -27,6 +27,7 @@ import json
 import math
 import os
 import sys
+import textwrap
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -326,7 +327,8 @@ def make_train(args: Args, env: go1_env.Go1Env, actor_hidden):
     q_net = MLP(tuple(args.q_hidden), len(TIERS))
     optimizer = optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(args.learning_rate))
     m, n = args.num_maps, args.num_envs // args.num_maps
-    single = None if args.experts == "four" else TIERS.index(terrain_lib.tier_row(args.expert_speed).speed)
+    # --experts single loads one expert: its row in the stack is 0, whatever its tier
+    single = None if args.experts == "four" else 0
     reset = over_maps(env.reset, (None, 0))
     reset_where = over_maps(env.reset_where, (None, 0, 0))
     # the experts are shared by every robot of every map
@@ -564,9 +566,11 @@ def choice_report(choices: np.ndarray, out: Path, title: str) -> str:
     colors = plt.cm.viridis(np.linspace(0.15, 0.9, len(TIERS)))
     for t, speed in enumerate(TIERS):
         vals = np.array([frac[t] for _, frac in rows])
-        ax.barh([name for name, _ in rows], vals, left=left, color=colors[t], label=f"{speed} m/s")
+        ax.barh([name if name != "flat" else "flat border" for name, _ in rows], vals, left=left,
+                color=colors[t], label=f"{speed} m/s")
         left += vals
-    ax.set(xlabel="fraction of decisions", title=title, xlim=(0, 1))
+    ax.set(xlabel="fraction of decisions", xlim=(0, 1))
+    ax.set_title(textwrap.fill(title, 70), fontsize=10)
     ax.legend(ncol=4, fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.08))
     fig.tight_layout()
     fig.savefig(out / "choices.png")
@@ -607,6 +611,7 @@ def train(args: Args) -> Path:
           f"{args.decisions_per_iteration} decisions ({steps_per_iter:,} env steps each), "
           f"{args.updates_per_iteration} updates of {args.batch_size} per iteration")
     last_ckpt, first = time.time(), True
+    saved = f"{args.resume} (iteration {start})" if args.resume else None  # last checkpoint of this run
     total_choices = np.zeros((len(TERRAIN_TYPES), len(TIERS)))
     it = start
     stop = ppo_expert.install_stop_handler()
@@ -621,9 +626,8 @@ def train(args: Args) -> Path:
         learned = np.arange(it, it + args.iterations_per_chunk) >= args.learning_starts
         bad_q = not all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(new_ts.q_params))
         if bad_q or not np.isfinite(metrics["losses/td_loss"][learned]).all():
-            last = f"{ckpt} (iteration {it})" if ckpt.is_file() else "none written yet"
             sys.exit(f"error: NaN in the TD loss or Q-network during iterations {it}..{it + args.iterations_per_chunk - 1}; "
-                     f"training stopped, last good checkpoint: {last}")
+                     f"training stopped, last good checkpoint: {saved or 'none written yet'}")
         ts = new_ts
         sps = steps_per_iter * args.iterations_per_chunk / dt
         for i in range(args.iterations_per_chunk):
@@ -651,6 +655,7 @@ def train(args: Args) -> Path:
         wall = wall_before + time.time() - t0
         if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters or stop:
             save_checkpoint(ckpt, args, ts, files, env_steps, wall)
+            saved = f"{ckpt} (iteration {it})"
             last_ckpt = time.time()
     ppo_expert.plot_curve(csv_path, out / "curve.png",
                           f"DDQN selector ({args.experts}): mean selector episode return (Eq. 4)")

@@ -25,8 +25,10 @@ compiled once runs on every terrain seed of the same layout.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
+import io
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
@@ -37,7 +39,9 @@ import mujoco
 import numpy as np
 import tyro
 from flax import struct
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a note when the optional Warp backend is absent
+    from mujoco import mjx
 
 import terrain as terrain_lib
 from terrain import TerrainConfig, TerrainError
