@@ -122,6 +122,9 @@ class Args:
         if self.terrain_seed < 0 or last_seed >= min(terrain_lib.EVAL_SEEDS):
             raise EnvError(f"training map seeds {self.terrain_seed * self.num_maps}..{last_seed} must lie in "
                            f"0..{min(terrain_lib.EVAL_SEEDS) - 1}, below the evaluation seeds")
+        if self.buffer_size < self.num_envs:
+            raise EnvError(f"--buffer-size {self.buffer_size} must hold at least one decision of every robot "
+                           f"(--num-envs {self.num_envs})")
         if self.env.terrain.layout != "eval":
             raise EnvError("the selector trains on the paper's mixed layout: --env.terrain.layout eval")
         object.__setattr__(self, "env", dataclasses.replace(self.env, auto_reset=False))
@@ -561,7 +564,7 @@ def choice_report(choices: np.ndarray, out: Path, title: str) -> str:
                      + " | ".join(f"{f:.1%}" for f in frac) + f" | {np.dot(frac, TIERS):.2f} |")
     table = "\n".join(lines)
     (out / "choices.md").write_text(f"{title}\n\n{table}\n")
-    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     left = np.zeros(len(rows))
     colors = plt.cm.viridis(np.linspace(0.15, 0.9, len(TIERS)))
     for t, speed in enumerate(TIERS):
@@ -571,7 +574,7 @@ def choice_report(choices: np.ndarray, out: Path, title: str) -> str:
         left += vals
     ax.set(xlabel="fraction of decisions", xlim=(0, 1))
     ax.set_title(textwrap.fill(title, 70), fontsize=10)
-    ax.legend(ncol=4, fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.08))
+    ax.legend(ncol=4, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
     fig.tight_layout()
     fig.savefig(out / "choices.png")
     plt.close(fig)
@@ -612,7 +615,6 @@ def train(args: Args) -> Path:
           f"{args.updates_per_iteration} updates of {args.batch_size} per iteration")
     last_ckpt, first = time.time(), True
     saved = f"{args.resume} (iteration {start})" if args.resume else None  # last checkpoint of this run
-    total_choices = np.zeros((len(TERRAIN_TYPES), len(TIERS)))
     it = start
     stop = ppo_expert.install_stop_handler()
     while it < n_iters and not stop:
@@ -639,7 +641,6 @@ def train(args: Args) -> Path:
                 for j, s in enumerate(TIERS):
                     row[f"choice/{name}/{s}"] = float(metrics["choices"][i][k][j] / tot)
             rows.append(row)
-        total_choices += metrics["choices"][-1]
         it += args.iterations_per_chunk
         with open(csv_path.with_suffix(".tmp"), "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[-1].keys()))
@@ -670,9 +671,9 @@ def train(args: Args) -> Path:
 
 def greedy_choices(args: Args, env, env_params, experts, actor_hidden, ts: TrainState) -> np.ndarray:
     """Counts [types, tiers] of greedy choices over report_episodes fresh episodes (no exploration)."""
-    report = dataclasses.replace(args, num_envs=args.num_maps * max(1, args.report_episodes // args.num_maps),
-                                 buffer_size=1, iterations=1, learning_starts=10**9, iterations_per_chunk=1,
-                                 epsilon_start=0.0, epsilon_end=0.0)
+    n = args.num_maps * max(1, args.report_episodes // args.num_maps)
+    report = dataclasses.replace(args, num_envs=n, buffer_size=n, iterations=1, learning_starts=10**9,
+                                 iterations_per_chunk=1, epsilon_start=0.0, epsilon_end=0.0)
     init, chunk, _, _ = make_train(report, env, actor_hidden)
     rts = init(jax.random.PRNGKey(args.seed + 12345), env_params)
     copy = lambda tree: jax.tree.map(jnp.copy, tree)  # noqa: E731  (the chunk donates its input)

@@ -14,7 +14,8 @@ Follows the seed paper (Zhang et al. 2024, §2.4-3) on top of legged_gym's defin
     heading controller that holds the spawn heading. `set_command` changes it from outside.
   - Every reward term of the paper's Table 1 with legged_gym's definitions and weights (times dt),
     one function per term, each logged as `reward/<term>`.
-  - A fall (trunk touches the terrain, trunk flipped, or trunk within `fall_height` of the ground)
+  - A fall (a trunk sphere touches the terrain or the trunk flips; with feet-only collisions, the
+    trunk within `fall_height` of the ground)
     terminates; the 10 s limit and leaving the map truncate. Auto-reset re-samples tile, heading
     and command.
 
@@ -61,8 +62,9 @@ SCAN_POINTS = np.stack(np.meshgrid(_SCAN_X, _SCAN_Y, indexing="ij"), -1).reshape
 _FOOTPRINT = np.array([[x, y] for x in (-0.3, 0.0, 0.3) for y in (-0.2, 0.0, 0.2)])
 
 
-class EnvError(ValueError):
-    """Bad environment input; the message is one line that names the valid values."""
+class EnvError(Exception):
+    """Bad environment input; the message is one line that names the valid values (not a
+    ValueError, for the same reason as terrain.TerrainError)."""
 
 
 @dataclass(frozen=True)
@@ -152,7 +154,9 @@ class EnvConfig:
     spawn_height: float = 0.34
     """Trunk height above the highest ground under the robot at spawn (m)."""
     fall_height: float = 0.12
-    """Trunk origin closer than this to the ground under it counts as a fall (m)."""
+    """contacts='feet' only (no trunk spheres to touch the ground): a trunk origin closer than this
+    to the ground under it counts as a fall (m). The other collision sets ignore it: over a 0.15 m
+    cuboid a walking trunk is only 0.12 m above the ground beneath it."""
     tracking_sigma: float = 0.25
     """sigma of the tracking rewards (legged_gym)."""
     air_time_target: float = 0.5
@@ -363,12 +367,13 @@ class Go1Env:
                            f"tiles does not fit this env's {self.terrain_shape} / {self.tiles_shape}")
         m = copy.copy(self.mj_model)  # leave the env's own model (the map it was built with) alone
         terrain_lib.write_heights(m, terrain)
-        model = mjx.put_model(m, impl="jax")
+        device = jax.local_devices()[0]  # in a multi-process run jax.devices()[0] may be another process's
+        model = mjx.put_model(m, impl="jax", device=device)
         xmin, xmax, ymin, ymax = terrain.extent
         margin = 1.0
         return EnvParams(
             model=model,
-            data0=mjx.make_data(model, impl="jax"),
+            data0=mjx.make_data(model, impl="jax", device=device),
             heights=jnp.asarray(terrain.heights),
             origin=jnp.asarray(terrain.origin, dtype=jnp.float32),
             bounds=jnp.array([xmin + margin, xmax - margin, ymin + margin, ymax - margin], jnp.float32),
@@ -585,9 +590,11 @@ class Go1Env:
         if cfg.only_positive_rewards:
             reward = jnp.maximum(reward, 0.0)
 
-        ground = self.terrain_height(params, qpos[None, :2])[0]
         up_z = rot[2, 2]
-        terminated = trunk_contact | (up_z < 0.0) | (qpos[2] - ground < cfg.fall_height)
+        terminated = trunk_contact | (up_z < 0.0)
+        if cfg.contacts == "feet":
+            ground = self.terrain_height(params, qpos[None, :2])[0]
+            terminated = terminated | (qpos[2] - ground < cfg.fall_height)
         step_count = state.step_count + 1
         b = params.bounds
         off_map = (qpos[0] < b[0]) | (qpos[0] > b[1]) | (qpos[1] < b[2]) | (qpos[1] > b[3])

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import serialization, struct
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 import go1_env
@@ -99,6 +100,13 @@ class Args:
     on the tier's training terrain (eval_episodes episodes each, deterministic policy)."""
     eval_episodes: int = 256
     """Episodes per evaluation."""
+    coordinator_address: Optional[str] = None
+    """host:port of process 0, for one run over several processes or hosts (jax.distributed.initialize);
+    None = a single process (which still uses every local device)."""
+    num_processes: int = 1
+    """Processes in the run, with --coordinator-address."""
+    process_id: int = 0
+    """This process's index in 0..num_processes-1, with --coordinator-address."""
     env: EnvConfig = field(default_factory=EnvConfig)
     """The environment (its tier comes from --speed)."""
 
@@ -108,6 +116,8 @@ class Args:
         for name in ("num_envs", "num_steps", "update_epochs", "num_minibatches", "iterations_per_chunk"):
             if getattr(self, name) < 1:
                 raise EnvError(f"--{name.replace('_', '-')} must be at least 1")
+        if not 0 <= self.process_id < self.num_processes:
+            raise EnvError(f"--process-id {self.process_id} must lie in 0..{self.num_processes - 1}")
         if self.num_envs % self.num_minibatches:
             raise EnvError(f"--num-envs {self.num_envs} must divide by --num-minibatches {self.num_minibatches}")
 
@@ -269,7 +279,7 @@ MAGIC = b"GO1CKPT1"
 FORMAT = "dual-layer-go1/ppo-expert/1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(Exception):
     """A checkpoint that cannot be used; the message is one line."""
 
 
@@ -309,6 +319,10 @@ def net_description(args: Args) -> dict:
 
 
 def save_checkpoint(path, args: Args, ts: TrainState, env_steps: int, wall_time: float) -> None:
+    """Every process calls it (the robots' states are gathered from all of them); process 0 writes."""
+    env_state = gather_to_host(go1_env.compact_state(ts.env_state))
+    if jax.process_index() != 0:
+        return
     payload = {
         "format": FORMAT,
         "tier": float(args.speed),
@@ -327,7 +341,7 @@ def save_checkpoint(path, args: Args, ts: TrainState, env_steps: int, wall_time:
     write_blob(path, payload)
     write_blob(Path(path).with_name("envstate.msgpack"), {
         "format": FORMAT + "/envstate", "iteration": int(ts.iteration),
-        "state": to_numpy(go1_env.compact_state(ts.env_state)),
+        "state": env_state,
     })
 
 
@@ -381,8 +395,53 @@ def policy_action(actor_hidden, actor_params, normalizer: Normalizer, obs):
 # ----------------------------------------------------------------------------------------------
 
 def make_mesh() -> Mesh:
-    """All local devices on one axis; robots (the env batch) are split along it."""
+    """Every device of every process on one axis; robots (the env batch) are split along it."""
     return Mesh(np.array(jax.devices()), ("envs",))
+
+
+def init_distributed(args: Args) -> None:
+    """Join a multi-process run (several hosts, or several processes on one host)."""
+    if args.coordinator_address is None:
+        return
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU processes; GPUs use NCCL
+    jax.distributed.initialize(args.coordinator_address, args.num_processes, args.process_id)
+
+
+def put_global(tree, sharding):
+    """Place host values (the same on every process) on a sharding that may span processes."""
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+    return jax.tree.map(put, tree)
+
+
+def gather_to_host(tree):
+    """numpy copies of arrays that may be split over processes; a collective, every process calls it."""
+    if jax.process_count() == 1:
+        return to_numpy(tree)
+    return multihost_utils.process_allgather(tree, tiled=True)  # global arrays come back whole
+
+
+def agree(*flags: bool) -> list[bool]:
+    """One decision for every process: a flag holds if it holds on any process."""
+    f = np.asarray(flags, bool)
+    if jax.process_count() > 1:
+        f = np.asarray(multihost_utils.process_allgather(f)).reshape(-1, len(flags)).any(axis=0)
+    return [bool(x) for x in f]
+
+
+def barrier(name: str, timeout_s: int = 1800) -> None:
+    """Wait until every process gets here (the coordination service's barrier, not a device
+    collective: gloo gives up on a peer after 30 s, and processes compile at different speeds)."""
+    if jax.process_count() > 1:
+        from jax._src import distributed  # the public API has no barrier with a timeout
+
+        distributed.global_state.client.wait_at_barrier(name, timeout_s * 1000)
+
+
+@jax.jit
+def all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.array([jnp.isfinite(x).all() for x in jax.tree.leaves(tree)]))
 
 
 def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
@@ -558,12 +617,12 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env_params, env_s
         blob = read_blob(env_file)
         if blob.get("iteration") == payload["iteration"] and blob["state"]["obs"].shape[0] == args.num_envs:
             env_state = go1_env.expand_state(env_params, blob["state"])
-            ts = ts.replace(env_state=jax.device_put(env_state, env_sharding))
+            ts = ts.replace(env_state=put_global(env_state, env_sharding))
             exact = True
     if not exact:
         print(f"note: no matching {env_file.name} next to {path}; the robots start fresh episodes")
     # place every leaf as init placed it, so that the jitted chunk sees the same input types
-    ts = jax.device_put(ts, jax.tree.map(lambda x: x.sharding, init_ts))
+    ts = jax.tree.map(lambda x, ref: put_global(x, ref.sharding), ts, init_ts)
     return ts, payload
 
 
@@ -688,47 +747,55 @@ def train(args: Args) -> Path:
     mesh = make_mesh()
     env, env_params = go1_env.make_env(args.env)
     init, train_chunk, _, replicated, env_sharding = make_train(args, env, mesh)
-    env_params = jax.device_put(env_params, replicated)
+    env_params = put_global(env_params, replicated)
+    main_process = jax.process_index() == 0
+    log = print if main_process else (lambda *a, **k: None)
 
     t0 = time.time()
-    ts = init(jax.random.PRNGKey(args.seed), env_params)
+    ts = init(put_global(jax.random.PRNGKey(args.seed), replicated), env_params)
     env_steps, wall_before = 0, 0.0
     if args.resume:
         ts, payload = restore_train_state(args.resume, args, ts, env_params, env_sharding)
         env_steps, wall_before = payload["env_steps"], payload["wall_time"]
-        print(f"resumed {args.resume} at iteration {int(ts.iteration)} ({env_steps:,} env steps)")
+        log(f"resumed {args.resume} at iteration {int(ts.iteration)} ({env_steps:,} env steps)")
     start_iter = int(ts.iteration)
     n_iters = args.num_iterations
     if start_iter >= n_iters:
-        print(f"nothing to do: the checkpoint is at iteration {start_iter} of {n_iters}")
+        log(f"nothing to do: the checkpoint is at iteration {start_iter} of {n_iters}")
         return ckpt_path
 
     # keep the CSV rows up to the checkpoint; rows a crash wrote after it are dropped
     rows = []
     if args.resume and csv_path.is_file():
         rows = [r for r in csv.DictReader(open(csv_path)) if int(r["iteration"]) < start_iter]
-    fieldnames = None
 
-    print(f"PPO expert {args.speed} m/s: {args.num_envs} robots x {args.num_steps} steps = "
-          f"{args.batch_size:,} steps/iteration, {n_iters} iterations ({n_iters * args.batch_size:,} "
-          f"steps), {mesh.devices.size} device(s) [{jax.devices()[0].platform}]")
+    log(f"PPO expert {args.speed} m/s: {args.num_envs} robots x {args.num_steps} steps = "
+        f"{args.batch_size:,} steps/iteration, {n_iters} iterations ({n_iters * args.batch_size:,} "
+        f"steps), {mesh.devices.size} device(s) in {jax.process_count()} process(es) [{jax.devices()[0].platform}]")
     last_ckpt = time.time()
+    saved = f"{args.resume} (iteration {start_iter})" if args.resume else None  # last checkpoint of this run
     compile_s = None
     it = start_iter
     stop = install_stop_handler()
-    while it < n_iters and not stop:
+    stopping = False
+    run_chunk, aot_s = train_chunk, 0.0
+    if jax.process_count() > 1:  # compile first, then start the first collective together
+        t = time.time()
+        run_chunk = train_chunk.lower(ts, env_params).compile()
+        barrier("ppo_expert/compiled")
+        aot_s = time.time() - t
+    while it < n_iters and not stopping:
         t_chunk = time.time()
-        new_ts, metrics = train_chunk(ts, env_params)
-        metrics = jax.device_get(metrics)
+        new_ts, metrics = run_chunk(ts, env_params)
+        metrics = gather_to_host(metrics)
         chunk_s = time.time() - t_chunk
         if compile_s is None:
-            compile_s = chunk_s  # the first call includes compilation
-            print(f"first chunk (compile + run): {compile_s:.1f} s")
+            compile_s = aot_s + chunk_s  # the first call includes compilation
+            log(f"first chunk (compile + run): {compile_s:.1f} s")
         bad = [k for k, v in metrics.items() if k.startswith("losses/") and not np.isfinite(v).all()]
-        if bad or not all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(new_ts.params)):
-            last = f"{ckpt_path} (iteration {it})" if ckpt_path.is_file() else "none written yet"
+        if bad or not bool(gather_to_host(all_finite(new_ts.params))):
             sys.exit(f"error: NaN in {', '.join(bad) or 'parameters'} during iterations {it}..{it + args.iterations_per_chunk - 1}; "
-                     f"training stopped, last good checkpoint: {last}")
+                     f"training stopped, last good checkpoint: {saved or 'none written yet'}")
         ts = new_ts
         steps_chunk = args.batch_size * args.iterations_per_chunk
         sps = steps_chunk / chunk_s
@@ -738,25 +805,29 @@ def train(args: Args) -> Path:
             row.update({k: float(v[i]) for k, v in metrics.items()})
             rows.append(row)
         it += args.iterations_per_chunk
-        fieldnames = list(rows[-1].keys())
-        with open(csv_path.with_suffix(".tmp"), "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fieldnames)
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(csv_path.with_suffix(".tmp"), csv_path)
+        if main_process:
+            with open(csv_path.with_suffix(".tmp"), "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[-1].keys()))
+                w.writeheader()
+                w.writerows(rows)
+            os.replace(csv_path.with_suffix(".tmp"), csv_path)
         wall = wall_before + time.time() - t0
         r = rows[-1]
         eta = (n_iters - it) * args.batch_size / sps
-        print(f"it {it:5d}/{n_iters} | steps {env_steps:>12,} | return {r['charts/episodic_return']:7.3f} | "
+        log(f"it {it:5d}/{n_iters} | steps {env_steps:>12,} | return {r['charts/episodic_return']:7.3f} | "
               f"vx {r['speed/forward']:5.2f}/{r['speed/command']:5.2f} | falls {r['episode/fall_rate']:.3f} | "
               f"level {r['curriculum/level']:.2f} | cmd<={r['curriculum/command_max']:.1f} | kl {r['losses/approx_kl']:.4f} | lr {r['charts/learning_rate']:.1e} | "
               f"SPS {sps:>9,.0f} | ETA {_fmt_eta(eta)}", flush=True)
-        if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters or stop:
+        # every process takes the same decisions (saving gathers the robots from all of them)
+        due, stopping = agree(time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters, bool(stop))
+        if due or stopping:
             save_checkpoint(ckpt_path, args, ts, env_steps, wall)
+            saved = f"{ckpt_path} (iteration {it})"
             last_ckpt = time.time()
-    plot_curve(csv_path, out / "curve.png", f"PPO expert {args.speed} m/s: mean episodic return")
+    if main_process:
+        plot_curve(csv_path, out / "curve.png", f"PPO expert {args.speed} m/s: mean episodic return")
     total = wall_before + time.time() - t0
-    print(f"done: {env_steps:,} env steps in {total:.0f} s wall ({compile_s:.0f} s first chunk), "
+    log(f"done: {env_steps:,} env steps in {total:.0f} s wall ({compile_s:.0f} s first chunk), "
           f"checkpoint {ckpt_path}")
     return ckpt_path
 
@@ -771,6 +842,7 @@ def main(args: Args) -> None:
         print(f"  own training terrain (all levels): falls {rough['fall_rate']:.3f}, "
               f"mean speed {rough['mean_speed']:.3f} m/s at mean command {rough['command']:.2f}")
         return
+    init_distributed(args)
     train(args)
 
 

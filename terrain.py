@@ -49,8 +49,10 @@ EVAL_SEEDS = tuple(range(1000, 1010))
 Z_MIN, Z_RANGE, HFIELD_BASE = -2.0, 4.0, 1.0  # m
 
 
-class TerrainError(ValueError):
-    """Bad terrain input; the message is one line that names the valid values."""
+class TerrainError(Exception):
+    """Bad terrain input; the message is one line that names the valid values.
+
+    Not a ValueError: tyro reformats those into a multi-line box, the scripts print ours on one line."""
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,119 @@
+"""evaluate.py: the distance measure, the shared routes, a tiny end-to-end run, bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import ddqn_speed
+import evaluate
+import go1_env
+import ppo_expert
+from terrain import TIERS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# -- the distance measure ---------------------------------------------------------------------
+
+def test_distance_straight_walk():
+    t = np.arange(1, 501)
+    x = (4.0 + 0.02 * t)[:, None]  # 1 m/s along +x
+    alive = np.ones((500, 1), bool)
+    np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [10.0], atol=1e-9)
+
+
+def test_distance_is_along_the_initial_heading_when_turning():
+    # a robot that turns 90 degrees left after 2 m and walks 3 m along +y has walked 2 m forward
+    x = np.concatenate([4.0 + np.linspace(0.02, 2.0, 100), np.full(400, 6.0)])[:, None]
+    alive = np.ones((500, 1), bool)
+    np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [2.0], atol=1e-9)
+
+
+def test_distance_stops_where_the_robot_fell():
+    t = np.arange(1, 501)
+    x = (4.0 + 0.05 * t)[:, None]  # 2.5 m/s, but it falls at step 200 and slides on
+    alive = np.ones((500, 1), bool)
+    alive[199:] = False  # alive[t] is False from the step of the fall on
+    np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [0.05 * 200], atol=1e-9)
+
+
+def test_plan_gives_every_method_the_same_routes():
+    plan = evaluate.make_plan((1, 4, 5, 6), 3)
+    for m in (1, 4, 5, 6):
+        assert plan.route[plan.method == m].tolist() == [0, 1, 2]
+    assert plan.fixed[plan.method == 4].tolist() == [3, 3, 3] and (plan.fixed[plan.method >= 5] == -1).all()
+    assert (plan.expert[plan.method == 5] == TIERS.index(2.5)).all() and (plan.expert[plan.method == 6] == -1).all()
+    assert plan.selector[plan.method == 5].tolist() == [1, 1, 1] and plan.selector[plan.method == 6].tolist() == [2, 2, 2]
+
+
+def test_bad_methods_and_seeds_are_refused():
+    with pytest.raises(go1_env.EnvError, match="methods are 1-6"):
+        evaluate.Args(methods=(7,))
+    with pytest.raises(go1_env.EnvError, match="training seeds"):
+        evaluate.Args(seeds=(3, 1000))
+
+
+# -- a tiny end-to-end run on random checkpoints ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def random_checkpoints(tmp_path_factory):
+    """Untrained experts (small networks) and untrained selectors over them."""
+    root = tmp_path_factory.mktemp("ckpt")
+    mesh = ppo_expert.make_mesh()
+    for s in TIERS:
+        args = ppo_expert.Args(speed=s, num_envs=2, num_minibatches=1, actor_hidden=(16, 16), critic_hidden=(16,))
+        env, params = go1_env.make_env(args.env)
+        init = ppo_expert.make_train(args, env, mesh)[0]
+        ppo_expert.save_checkpoint(root / "experts" / f"{s}" / "checkpoint.msgpack", args,
+                                   init(jax.random.PRNGKey(0), params), 0, 0.0)
+    for kind in ("four", "single"):
+        args = ddqn_speed.Args(experts=kind, expert_dir=str(root / "experts"), num_envs=2, num_maps=1,
+                               buffer_size=4, q_hidden=(16,))
+        speeds = TIERS if kind == "four" else (2.5,)
+        experts, hidden, files = ddqn_speed.load_experts(args.expert_dir, speeds)
+        env, params = ddqn_speed.make_maps(args)
+        init = ddqn_speed.make_train(args, env, hidden)[0]
+        ddqn_speed.save_checkpoint(root / "selectors" / kind / "checkpoint.msgpack", args,
+                                   init(jax.random.PRNGKey(1), params), files, 0, 0.0)
+    return root
+
+
+def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
+    root = random_checkpoints
+    out = tmp_path / "results"
+    cmd = [sys.executable, str(ROOT / "evaluate.py"), "--seeds", "1000", "1001", "--methods", "1", "4", "5", "6",
+           "--episodes", "1", "--out", str(out), "--expert-dir", str(root / "experts"),
+           "--selector-four", str(root / "selectors/four/checkpoint.msgpack"),
+           "--selector-single", str(root / "selectors/single/checkpoint.msgpack")]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "simulated 10.0 s of 10 s" in run.stdout
+    table = (out / "table4.md").read_text()
+    for m, paper in ((1, "4.8"), (4, "20.5"), (5, "24.2"), (6, "25.5")):
+        assert any(line.startswith(f"| {m} |") and f"| {paper} |" in line for line in table.splitlines())
+    data = json.loads((out / "table4.json").read_text())
+    assert data["meta"]["seeds"] == [1000, 1001]
+    for m in ("1", "4", "5", "6"):
+        r = data["methods"][m]
+        assert r["routes"] == 2 and len(r["per_map_m"]) == 2
+        assert np.isfinite(r["mean_m"]) and 0 <= r["falls"] <= 2
+        # an untrained expert cannot walk 10 s at more than the fastest tier's speed
+        assert -5.0 < r["mean_m"] < 35.0
+    assert "| Method |" in (out / "breakdown.md").read_text()
+    for png in ("table4.png", "figure4.png", "figure4_experts.png", "figure5.png"):
+        assert (out / png).stat().st_size > 5000, png
+
+
+def test_missing_checkpoint_names_the_file_and_command(tmp_path):
+    cmd = [sys.executable, str(ROOT / "evaluate.py"), "--expert-dir", str(tmp_path / "nothing")]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode != 0
+    msg = run.stderr.strip().splitlines()
+    assert len(msg) == 1 and "Traceback" not in run.stderr, run.stderr
+    assert str(tmp_path / "nothing" / "0.5" / "checkpoint.msgpack") in msg[0]
+    assert "python ppo_expert.py --speed 0.5" in msg[0]

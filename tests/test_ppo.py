@@ -1,0 +1,393 @@
+"""ppo_expert.py: the PPO maths against hand-computed values, checkpoints (save -> load, resume,
+refused files), the NaN guard, two devices, and a tiny end-to-end run of the script.
+
+Compiling a training chunk takes ~40 s on CPU. Every run here has the same shapes (TINY), so the
+session's persistent compilation cache (conftest `compile_cache`) compiles it once and every
+later run, in this process or in a subprocess, loads it.
+"""
+
+import csv
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import traverse_util
+from scipy import integrate, stats
+
+import ppo_expert
+from ppo_expert import Args, CheckpointError
+from terrain import TIERS
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = dict(speed=0.5, num_envs=4, num_steps=4, num_minibatches=1, iterations_per_chunk=1,
+            actor_hidden=(32, 32), critic_hidden=(32, 32))
+TINY_FLAGS = ["--speed", "0.5", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
+              "--iterations-per-chunk", "1", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32"]
+STEPS = 16  # env steps per iteration: 4 robots x 4 steps
+
+
+def flat_payload(path) -> dict:
+    """Every array a checkpoint restores from (params, optimizer, normaliser, lr, key, ...), flat."""
+    p = ppo_expert.read_blob(path)
+    tree = {k: p[k] for k in ("params", "opt_state", "normalizer", "lr", "command_range", "key",
+                              "iteration", "env_steps")}
+    return {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(tree).items()}
+
+
+def read_log(path) -> list[dict]:
+    return list(csv.DictReader(open(path)))
+
+
+def run_script(*args, env, timeout=300):
+    return subprocess.run([sys.executable, str(REPO / "ppo_expert.py"), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO, env=env)
+
+
+# -- PPO maths --------------------------------------------------------------------------------
+
+def test_compute_gae_matches_a_python_loop():
+    rng = np.random.default_rng(0)
+    T, N, gamma, lam = 7, 3, 0.9, 0.8
+    reward, value = rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    last_value = rng.normal(size=N)
+    done = np.zeros((T, N), bool)
+    done[2, 0] = done[4, 1] = done[5, 1] = done[T - 1, 2] = True  # mid-rollout, twice in a row, at the end
+    adv_want = np.zeros((T, N))
+    for n in range(N):
+        next_adv, next_value = 0.0, last_value[n]
+        for t in reversed(range(T)):
+            nonterminal = 0.0 if done[t, n] else 1.0
+            delta = reward[t, n] + gamma * next_value * nonterminal - value[t, n]
+            next_adv = delta + gamma * lam * nonterminal * next_adv
+            adv_want[t, n], next_value = next_adv, value[t, n]
+    adv, ret = ppo_expert.compute_gae(jnp.asarray(reward), jnp.asarray(value), jnp.asarray(done),
+                                      jnp.asarray(last_value), gamma, lam)
+    np.testing.assert_allclose(adv, adv_want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ret, adv_want + value, rtol=1e-5, atol=1e-6)
+
+
+def test_compute_gae_by_hand():
+    # two steps, the episode ends after the first: no bootstrap across it
+    r, v, last, g, lam = np.array([[1.0], [2.0]]), np.array([[0.5], [0.25]]), np.array([4.0]), 0.5, 0.5
+    adv, _ = ppo_expert.compute_gae(jnp.asarray(r), jnp.asarray(v), jnp.array([[True], [False]]),
+                                    jnp.asarray(last), g, lam)
+    a1 = 2.0 + 0.5 * 4.0 - 0.25  # 3.75
+    a0 = 1.0 - 0.5  # done: neither V(s1) nor a1 flows back
+    np.testing.assert_allclose(adv[:, 0], [a0, a1], rtol=1e-6)
+    adv, _ = ppo_expert.compute_gae(jnp.asarray(r), jnp.asarray(v), jnp.array([[False], [False]]),
+                                    jnp.asarray(last), g, lam)
+    np.testing.assert_allclose(adv[:, 0], [1.0 + 0.5 * 0.25 - 0.5 + 0.25 * a1, a1], rtol=1e-6)
+
+
+def test_policy_loss_by_hand():
+    ratio = np.array([0.5, 1.0, 1.5, 0.5])
+    adv = np.array([1.0, -1.0, 2.0, -2.0])
+    # per sample max(-A r, -A clip(r, 0.8, 1.2)):
+    # [max(-0.5, -0.8), max(1, 1), max(-3, -2.4), max(1, 1.6)] = [-0.5, 1, -2.4, 1.6]
+    loss = ppo_expert.policy_loss_fn(jnp.log(jnp.asarray(ratio)), jnp.zeros(4), jnp.asarray(adv), 0.2)
+    assert float(loss) == pytest.approx((-0.5 + 1.0 - 2.4 + 1.6) / 4, abs=1e-6)
+
+
+def test_value_loss_by_hand():
+    value, old, ret = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.9, 2.5, 2.5]), jnp.array([2.0, 1.0, 2.6])
+    unclipped = ppo_expert.value_loss_fn(value, old, ret, 0.2, clip_value=False)
+    assert float(unclipped) == pytest.approx((1.0 + 1.0 + 0.16) / 3, abs=1e-6)
+    # clipped values: 0.9 + 0.1 = 1.0 (inside the clip), 2.5 - 0.2 = 2.3, 2.5 + 0.2 = 2.7;
+    # squared errors 1.0 / 1.69 / 0.01 against unclipped 1.0 / 1.0 / 0.16, the larger of each kept
+    clipped = ppo_expert.value_loss_fn(value, old, ret, 0.2, clip_value=True)
+    assert float(clipped) == pytest.approx((1.0 + 1.69 + 0.16) / 3, abs=1e-6)
+
+
+def test_gaussian_logp_is_the_normal_density():
+    rng = np.random.default_rng(1)
+    mean, log_std, action = rng.normal(size=(5, 12)), rng.normal(scale=0.5, size=12), rng.normal(size=(5, 12))
+    want = stats.norm.logpdf(action, mean, np.exp(log_std)).sum(-1)
+    got = ppo_expert.gaussian_logp(jnp.asarray(mean), jnp.asarray(log_std), jnp.asarray(action))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_gaussian_kl_closed_forms_and_quadrature():
+    kl = lambda m0, s0, m1, s1: float(ppo_expert.gaussian_kl(  # noqa: E731
+        jnp.atleast_1d(m0), jnp.log(jnp.atleast_1d(s0)), jnp.atleast_1d(m1), jnp.log(jnp.atleast_1d(s1))))
+    assert kl(0.0, 1.0, 1.0, 1.0) == pytest.approx(0.5, abs=1e-6)  # unit variances: (dmu)^2 / 2
+    assert kl(0.0, 1.0, 0.0, 2.0) == pytest.approx(math.log(2) + 1 / 8 - 0.5, abs=1e-6)
+    assert kl(0.3, 0.7, 0.3, 0.7) == pytest.approx(0.0, abs=1e-6)
+    # KL(old || new), not the reverse: integrate p_old log(p_old / p_new) in one dimension
+    m0, s0, m1, s1 = 0.2, 0.5, -0.4, 1.3
+    p, q = stats.norm(m0, s0), stats.norm(m1, s1)
+    want, _ = integrate.quad(lambda x: p.pdf(x) * (p.logpdf(x) - q.logpdf(x)), -10, 10)
+    assert kl(m0, s0, m1, s1) == pytest.approx(want, rel=1e-5)
+    assert kl(m1, s1, m0, s0) != pytest.approx(want, rel=1e-2)
+    # summed over action dimensions
+    two = ppo_expert.gaussian_kl(jnp.array([m0, 0.0]), jnp.log(jnp.array([s0, 1.0])),
+                                 jnp.array([m1, 1.0]), jnp.log(jnp.array([s1, 1.0])))
+    assert float(two) == pytest.approx(want + 0.5, rel=1e-5)
+
+
+@pytest.mark.parametrize("lr, kl, expected", [
+    (1e-3, 0.05, 1e-3 / 1.5),  # KL > 2 desired: shrink
+    (1e-3, 0.001, 1.5e-3),  # KL < desired / 2: grow
+    (1e-3, 0.01, 1e-3),  # in between: keep
+    (1e-3, 0.02, 1e-3),  # the bounds themselves keep
+    (1e-3, 0.005, 1e-3),
+    (1e-3, 0.0, 1e-3),  # KL exactly 0 (nothing measured) keeps
+    (1.2e-5, 1.0, 1e-5),  # floor
+    (9e-3, 1e-4, 1e-2),  # ceiling
+])
+def test_adapt_lr(lr, kl, expected):
+    assert float(ppo_expert.adapt_lr(jnp.float32(lr), jnp.float32(kl), 0.01)) == pytest.approx(expected, rel=1e-6)
+
+
+@pytest.mark.parametrize("hi, tracking, expected_hi", [
+    (1.0, 0.9, 1.5),  # tracks well: widen by 0.5
+    (1.0, 0.8, 1.0),  # at the threshold: not above it
+    (1.0, 0.5, 1.0),
+    (1.2, 0.9, 1.5),  # capped at the tier's top
+    (1.5, 0.95, 1.5),
+])
+def test_command_curriculum(hi, tracking, expected_hi):
+    out = ppo_expert.command_curriculum(jnp.array([-1.0, hi]), jnp.float32(tracking), 1.5)
+    np.testing.assert_allclose(out, [-1.0, expected_hi], rtol=1e-6)
+
+
+def test_normalizer_folds_batches_like_their_concatenation():
+    rng = np.random.default_rng(2)
+    a = rng.normal(3.0, 2.0, size=(3, 40, 235)).astype(np.float32)  # [T, N, 235]: leading axes fold too
+    b = rng.normal(-1.0, 0.5, size=(70, 235)).astype(np.float32)
+    both = np.concatenate([a.reshape(-1, 235), b])
+    init = ppo_expert.normalizer_init()
+    folded = ppo_expert.normalizer_update(ppo_expert.normalizer_update(init, jnp.asarray(a)), jnp.asarray(b))
+    at_once = ppo_expert.normalizer_update(init, jnp.asarray(both))
+    for f in ("mean", "var", "count"):
+        np.testing.assert_allclose(getattr(folded, f), getattr(at_once, f), rtol=1e-5, atol=1e-5)
+    # the prior (count 1e-4) is negligible: the statistics of the 190 samples
+    np.testing.assert_allclose(folded.mean, both.mean(0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(folded.var, both.var(0), rtol=1e-5, atol=1e-5)
+    assert float(folded.count) == pytest.approx(len(both), abs=1e-3)
+    x = rng.normal(size=(5, 235)).astype(np.float32)
+    x[0, 0] = 1e3  # an outlier is clipped at 10 standard deviations
+    want = np.clip((x - both.mean(0)) / np.sqrt(both.var(0) + 1e-8), -10, 10)
+    got = ppo_expert.normalize(folded, jnp.asarray(x))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    assert float(got[0, 0]) == 10.0
+
+
+# -- training runs (one compiled program for all of them) --------------------------------------
+
+@pytest.fixture(scope="session")
+def ppo_runs(tmp_path_factory, compile_cache, run_train):
+    """Four iterations at once ("four"); two ("two", kept), then resumed to four ("resumed")."""
+    d = tmp_path_factory.mktemp("ppo")
+    record = []
+    out = {"four": run_train(ppo_expert, Args(**TINY, total_timesteps=4 * STEPS, out_dir=str(d / "four")), record)}
+    out["two"] = run_train(ppo_expert, Args(**TINY, total_timesteps=2 * STEPS, out_dir=str(d / "resumed")))
+    shutil.copytree(d / "resumed", d / "two")
+    out["resumed"] = run_train(ppo_expert, Args(**TINY, total_timesteps=4 * STEPS, out_dir=str(d / "resumed"),
+                                                resume=str(d / "resumed" / "checkpoint.msgpack")))
+    return SimpleNamespace(four=d / "four", two=d / "two", resumed=d / "resumed", out=out, four_ts=record[-1])
+
+
+def test_resume_continues_exactly(ppo_runs):
+    out = ppo_runs.out["resumed"]
+    assert "at iteration 2 (32 env steps)" in out
+    assert "no matching envstate" not in out  # the robots went on with their episodes
+    its = [line.split("|")[0].split()[1] for line in out.splitlines() if line.startswith("it ")]
+    assert its == ["3/4", "4/4"]  # it ran the last two iterations only
+    four, resumed = flat_payload(ppo_runs.four / "checkpoint.msgpack"), flat_payload(ppo_runs.resumed / "checkpoint.msgpack")
+    assert four.keys() == resumed.keys() and len(four) > 20
+    for k in four:
+        np.testing.assert_array_equal(resumed[k], four[k], err_msg=k)
+    assert int(four["iteration"]) == 4 and int(four["env_steps"]) == 4 * STEPS
+    # iterations 3-4 did move the parameters (the equality above is not that of two idle runs)
+    two = flat_payload(ppo_runs.two / "checkpoint.msgpack")
+    assert np.abs(two["params/actor/Dense_0/kernel"] - four["params/actor/Dense_0/kernel"]).max() > 1e-5
+    # the curve continues: rows 0-1 of the first half, 2-3 of the resumed run, as in one run
+    log4, logr = read_log(ppo_runs.four / "log.csv"), read_log(ppo_runs.resumed / "log.csv")
+    assert [r["iteration"] for r in logr] == ["0", "1", "2", "3"]
+    for r4, rr in zip(log4, logr):
+        for k in r4:
+            if k != "charts/SPS":
+                assert float(rr[k]) == pytest.approx(float(r4[k]), rel=1e-6, abs=1e-9, nan_ok=True), k
+
+
+def test_save_load_gives_the_identical_action(ppo_runs):
+    ts = ppo_runs.four_ts  # the TrainState the last checkpoint was written from
+    policy = ppo_expert.load_policy(ppo_runs.four / "checkpoint.msgpack", expect_tier=0.5)
+    assert policy.tier == 0.5 and policy.actor_hidden == (32, 32) and policy.env_config["tier"] == 0.5
+    assert float(ts.normalizer.count) > 4 * STEPS - 1  # the normaliser has seen the rollouts: it matters here
+    rng = np.random.default_rng(3)
+    obs = np.concatenate([np.asarray(ts.env_state.obs), rng.normal(size=(4, 235))]).astype(np.float32)
+    actor, _ = ppo_expert.make_networks(TINY["actor_hidden"], TINY["critic_hidden"])
+    want = actor.apply({"params": ts.params["actor"]}, ppo_expert.normalize(ts.normalizer, jnp.asarray(obs)))
+    got = ppo_expert.policy_action(policy.actor_hidden, policy.params, policy.normalizer, jnp.asarray(obs))
+    assert got.shape == (8, 12)
+    np.testing.assert_array_equal(got, want)
+    assert float(jnp.abs(got).max()) > 0
+
+
+@pytest.fixture(scope="session")
+def cli_run(tmp_path_factory, cache_env):
+    out = tmp_path_factory.mktemp("ppo_cli") / "run"
+    r = run_script(*TINY_FLAGS, "--total-timesteps", str(2 * STEPS), "--out-dir", str(out), env=cache_env())
+    return r, out
+
+
+def test_script_end_to_end(cli_run, ppo_runs):
+    r, out = cli_run
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "1 device(s)" in r.stdout and "done: 32 env steps" in r.stdout
+    for name in ("checkpoint.msgpack", "envstate.msgpack", "log.csv", "curve.png"):
+        assert (out / name).is_file(), name
+    assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = read_log(out / "log.csv")
+    assert [(r_["iteration"], r_["env_steps"]) for r_ in rows] == [("0", "16"), ("1", "32")]
+    for k in ("charts/episodic_return", "charts/SPS", "losses/value_loss", "losses/policy_loss",
+              "losses/approx_kl", "reward/tracking_lin_vel", "curriculum/command_max"):
+        assert np.isfinite([float(r_[k]) for r_ in rows]).all(), k
+    policy = ppo_expert.load_policy(out / "checkpoint.msgpack", expect_tier=0.5)
+    assert policy.tier == 0.5 and policy.actor_hidden == (32, 32)
+    with pytest.raises(CheckpointError, match="is the 0.5 m/s expert, expected the 1.5 m/s one"):
+        ppo_expert.load_policy(out / "checkpoint.msgpack", expect_tier=1.5)
+    # the flags parse into the same Args as the in-process run of two iterations: same result
+    cli, two = flat_payload(out / "checkpoint.msgpack"), flat_payload(ppo_runs.two / "checkpoint.msgpack")
+    for k in cli:
+        np.testing.assert_array_equal(cli[k], two[k], err_msg=k)
+
+
+def test_two_devices_train_like_one(cli_run, tmp_path, cache_env):
+    _, one = cli_run
+    out = tmp_path / "two_devices"
+    r = run_script(*TINY_FLAGS, "--total-timesteps", str(2 * STEPS), "--out-dir", str(out),
+                   env=cache_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "2 device(s)" in r.stdout  # the robots really were split over two devices
+    a, b = flat_payload(one / "checkpoint.msgpack"), flat_payload(out / "checkpoint.msgpack")
+    assert a.keys() == b.keys()
+    moved = 0
+    for k in a:
+        if k.startswith(("params/", "normalizer/", "lr", "opt_state/")):
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+            moved += 1
+    assert moved > 20
+
+
+def test_two_processes_train_like_one(cli_run, tmp_path, cache_env):
+    """jax.distributed on one machine: two processes of one CPU device each start, split the robots
+    and end with the parameters of the one-process run; only process 0 writes and prints."""
+    import socket
+
+    _, one = cli_run
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    out = tmp_path / "two_processes"
+    procs = [subprocess.Popen(
+        [sys.executable, str(REPO / "ppo_expert.py"), *TINY_FLAGS, "--total-timesteps", str(2 * STEPS),
+         "--out-dir", str(out), "--coordinator-address", f"localhost:{port}", "--num-processes", "2",
+         "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        env=cache_env()) for i in (0, 1)]
+    results = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, results):
+        assert p.returncode == 0, err[-3000:]
+    assert "2 device(s) in 2 process(es)" in results[0][0]
+    assert "done:" in results[0][0] and "done:" not in results[1][0]
+    a, b = flat_payload(one / "checkpoint.msgpack"), flat_payload(out / "checkpoint.msgpack")
+    assert a.keys() == b.keys()
+    for k in a:
+        if k.startswith(("params/", "normalizer/", "lr", "opt_state/")):
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    # the robots gathered from both processes make one envstate of all four robots
+    state = ppo_expert.read_blob(out / "envstate.msgpack")["state"]
+    assert state["obs"].shape == (4, 235)
+
+
+# -- bad input --------------------------------------------------------------------------------
+
+def test_cli_unknown_speed_fails_cleanly(tmp_path, cache_env):
+    out = tmp_path / "never"
+    r = run_script("--speed", "2.0", "--out-dir", str(out), env=cache_env(), timeout=120)
+    assert r.returncode != 0
+    text = r.stdout + r.stderr
+    assert "Traceback" not in text
+    lines = [line for line in text.splitlines() if "unknown speed tier 2.0" in line]
+    assert len(lines) == 1 and all(str(t) in lines[0] for t in TIERS), text
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("change, differs", [
+    ({"speed": 1.5}, "tier: 0.5 vs 1.5"),
+    ({"actor_hidden": (64, 64)}, "actor_hidden: [32, 32] vs [64, 64]"),
+    ({"critic_hidden": (32,)}, "critic_hidden: [32, 32] vs [32]"),
+])
+def test_resume_refuses_another_tier_or_network(ppo_runs, change, differs):
+    ckpt = ppo_runs.two / "checkpoint.msgpack"
+    args = Args(**{**TINY, **change}, resume=str(ckpt))
+    # the file is checked before anything of the run's own state is used
+    with pytest.raises(CheckpointError) as e:
+        ppo_expert.restore_train_state(ckpt, args, None, None, None)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"cannot resume {ckpt}") and differs in msg
+    others = [d for c, d in [("speed", "tier:"), ("actor_hidden", "actor_hidden:"), ("critic_hidden", "critic_hidden:")]
+              if c not in change]
+    assert not any(o in msg for o in others)  # only what differs is named
+
+
+def test_truncated_or_corrupt_checkpoint_is_refused(ppo_runs, tmp_path):
+    raw = (ppo_runs.two / "checkpoint.msgpack").read_bytes()
+    flipped = bytearray(raw)
+    flipped[len(raw) // 2] ^= 0x01
+    cases = {"good": raw, "truncated": raw[:len(raw) // 2], "flipped": bytes(flipped), "header": b"PK\x03\x04" + raw[4:]}
+    paths = {}
+    for name, data in cases.items():
+        paths[name] = tmp_path / name / "checkpoint.msgpack"
+        paths[name].parent.mkdir()
+        paths[name].write_bytes(data)
+    assert ppo_expert.load_policy(paths["good"], expect_tier=0.5).tier == 0.5
+    for name, expected in (("truncated", "truncated or corrupt"), ("flipped", "truncated or corrupt"),
+                           ("header", "bad header")):
+        with pytest.raises(CheckpointError) as e:
+            ppo_expert.load_policy(paths[name])
+        msg = str(e.value)
+        assert "\n" not in msg and str(paths[name]) in msg and expected in msg, msg
+        with pytest.raises(CheckpointError, match=expected):  # resuming refuses it the same way
+            ppo_expert.restore_train_state(paths[name], Args(**TINY), None, None, None)
+    with pytest.raises(CheckpointError, match="no checkpoint at"):
+        ppo_expert.load_policy(tmp_path / "absent.msgpack")
+
+
+def _files(d: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+
+
+def test_nan_stops_a_resumed_run_and_keeps_its_checkpoint(ppo_runs, tmp_path, run_train):
+    d = tmp_path / "run"
+    shutil.copytree(ppo_runs.two, d)
+    ckpt = d / "checkpoint.msgpack"
+    payload = ppo_expert.read_blob(ckpt)
+    payload["lr"] = float("nan")  # the next update turns every parameter into NaN
+    ppo_expert.write_blob(ckpt, payload)
+    before = _files(d)
+    with pytest.raises(SystemExit) as e:
+        run_train(ppo_expert, Args(**TINY, total_timesteps=4 * STEPS, out_dir=str(d), resume=str(ckpt)))
+    msg = str(e.value.code)
+    assert "\n" not in msg and msg.startswith("error: NaN in ") and "during iterations 2..2" in msg, msg
+    assert msg.endswith(f"last good checkpoint: {ckpt} (iteration 2)")
+    assert _files(d) == before  # checkpoint, envstate and log untouched
+
+
+def test_nan_in_a_fresh_run_points_at_no_stale_checkpoint(ppo_runs, tmp_path, run_train):
+    d = tmp_path / "run"
+    shutil.copytree(ppo_runs.two, d)  # an earlier run's files (iteration 2) in the out dir
+    before = _files(d)
+    with pytest.raises(SystemExit) as e:
+        run_train(ppo_expert, Args(**TINY, total_timesteps=2 * STEPS, out_dir=str(d), learning_rate=float("nan")))
+    msg = str(e.value.code)
+    assert "\n" not in msg and msg.startswith("error: NaN in ") and "during iterations 0..0" in msg, msg
+    assert msg.endswith("last good checkpoint: none written yet")  # this run wrote none
+    assert _files(d) == before
