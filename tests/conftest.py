@@ -284,3 +284,14 @@ def train_in_process(module, args, record: Optional[list] = None) -> str:
 @pytest.fixture(scope="session")
 def run_train() -> Callable[..., str]:
     return train_in_process
+
+
+def check_tier_error(result, out_dir: Path) -> None:
+    """A script given an unknown speed tier: non-zero exit, no traceback, one line that names the
+    bad value and every tier, and nothing written."""
+    assert result.returncode != 0
+    text = result.stdout + result.stderr
+    assert "Traceback" not in text
+    lines = [line for line in text.splitlines() if "unknown speed tier 2.0" in line]
+    assert len(lines) == 1 and all(str(t) in lines[0] for t in terrain_lib.TIERS), text
+    assert not out_dir.exists()

@@ -20,6 +20,7 @@ import pytest
 
 import ddqn_speed
 import go1_env
+from conftest import check_tier_error
 import ppo_expert
 from ddqn_speed import DECISION_STEPS, CheckpointError, expert_path
 from go1_env import OBS_SIZE
@@ -289,9 +290,4 @@ def test_expert_of_another_tier_is_refused(expert_dir, tmp_path, cache_env):
 def test_cli_unknown_expert_speed_fails_cleanly(tmp_path, cache_env):
     out = tmp_path / "never"
     r = run_script("--experts", "single", "--expert-speed", "2.0", "--out-dir", str(out), env=cache_env())
-    assert r.returncode != 0
-    text = r.stdout + r.stderr
-    assert "Traceback" not in text
-    lines = [line for line in text.splitlines() if "unknown speed tier 2.0" in line]
-    assert len(lines) == 1 and all(str(t) in lines[0] for t in TIERS), text
-    assert not out.exists()
+    check_tier_error(r, out)

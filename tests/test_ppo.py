@@ -20,9 +20,9 @@ import pytest
 from flax import traverse_util
 from scipy import integrate, stats
 
+from conftest import check_tier_error
 import ppo_expert
 from ppo_expert import Args, CheckpointError
-from terrain import TIERS
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = dict(speed=0.5, num_envs=4, num_steps=4, num_minibatches=1, iterations_per_chunk=1,
@@ -312,12 +312,7 @@ def test_two_processes_train_like_one(cli_run, tmp_path, cache_env):
 def test_cli_unknown_speed_fails_cleanly(tmp_path, cache_env):
     out = tmp_path / "never"
     r = run_script("--speed", "2.0", "--out-dir", str(out), env=cache_env(), timeout=120)
-    assert r.returncode != 0
-    text = r.stdout + r.stderr
-    assert "Traceback" not in text
-    lines = [line for line in text.splitlines() if "unknown speed tier 2.0" in line]
-    assert len(lines) == 1 and all(str(t) in lines[0] for t in TIERS), text
-    assert not out.exists()
+    check_tier_error(r, out)
 
 
 @pytest.mark.parametrize("change, differs", [
