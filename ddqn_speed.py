@@ -43,7 +43,7 @@ from flax import serialization, struct
 import go1_env
 import ppo_expert
 import terrain as terrain_lib
-from go1_env import EnvConfig, EnvError, NUM_ACTIONS, OBS_SIZE
+from go1_env import EnvConfig, EnvError, OBS_SIZE
 from ppo_expert import MLP, CheckpointError, Normalizer, normalize, normalizer_init, normalizer_update
 from terrain import TIERS, TERRAIN_TYPES, TerrainConfig, TerrainError
 

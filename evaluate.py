@@ -473,7 +473,6 @@ def evaluate(args: Args) -> dict:
         params.append(env.make_params(step_terrain))
     params = ddqn_speed.stack_params(params)
     plan = make_plan(args.methods, args.episodes)
-    n_maps = len(args.seeds) + (1 if args.figures else 0)
     print(f"Table 4: methods {list(args.methods)} x {len(args.seeds)} maps x {args.episodes} routes = "
           f"{plan.route.size * len(args.seeds)} robots{' + the Figure 5 step map' if args.figures else ''}, "
           f"{jax.devices()[0].platform}")

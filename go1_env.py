@@ -45,7 +45,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a note when the op
     from mujoco import mjx
 
 import terrain as terrain_lib
-from terrain import TerrainConfig, TerrainError
+from terrain import TerrainConfig
 
 ASSET = Path(__file__).resolve().parent / "assets" / "go1.xml"
 OBS_SIZE = 235

@@ -15,7 +15,6 @@ Timings are the median of --repeats calls after one warm-up call, each ended by 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import statistics
 import sys
@@ -23,7 +22,6 @@ import time
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import go1_env  # noqa: E402
@@ -112,8 +110,8 @@ def main(args: Args) -> None:
             rows.append(r)
             print(f"  {contacts:10s} {n:6d} envs: env {r['env_sps']:>10,.0f} steps/s, physics "
                   f"{r['phys_sps'] or 0:>10,.0f}, compile {r['compile_s']:.1f} s", flush=True)
-    print(f"\n| collision set | contact slots | envs | env steps/s | physics floor (policy steps/s) | "
-          f"env / floor | env compile (s) | env memory (GiB) |")
+    print("\n| collision set | contact slots | envs | env steps/s | physics floor (policy steps/s) | "
+          "env / floor | env compile (s) | env memory (GiB) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         mem = f"{r['mem_gib']:.2f}" if r["mem_gib"] is not None else "n/a"

@@ -303,9 +303,6 @@ def _quat_rpy(roll, pitch, yaw):
 def test_geom_contacts_match_mujoco(eval_env, flat_params, flat_terrain):
     """Which feet, calves and trunk spheres touch the ground, read from MJX contacts by
     geom_contacts, equals plain MuJoCo's contact list for the same poses on flat ground."""
-    import mujoco
-    from mujoco import mjx
-
     env = eval_env.env
     home = np.asarray(env.default_pose, np.float64)
     # trunk origin to the bottom of the rear feet / of the rear knees at the default pose (m); the
