@@ -47,6 +47,11 @@ from go1_env import EnvConfig, EnvError, OBS_SIZE
 from ppo_expert import MLP, CheckpointError, Normalizer, normalize, normalizer_init, normalizer_update
 from terrain import TIERS, TERRAIN_TYPES, TerrainConfig, TerrainError
 
+def training_map_seeds(terrain_seed: int, num_maps: int) -> tuple[int, ...]:
+    """Map k of a selector run uses seed terrain_seed * num_maps + k."""
+    return tuple(terrain_seed * num_maps + k for k in range(num_maps))
+
+
 DECISION_STEPS = 20
 """Policy steps (0.02 s) per selector decision: 2.5 Hz, as in the paper."""
 
@@ -131,7 +136,7 @@ class Args:
 
     @property
     def map_seeds(self) -> tuple[int, ...]:
-        return tuple(self.terrain_seed * self.num_maps + k for k in range(self.num_maps))
+        return training_map_seeds(self.terrain_seed, self.num_maps)
 
     @property
     def decisions_per_iteration(self) -> int:
@@ -432,7 +437,7 @@ def make_train(args: Args, env: go1_env.Go1Env, actor_hidden):
         return jax.lax.scan(lambda ts, _: iteration(ts, env_params, experts), ts, None,
                             length=args.iterations_per_chunk)
 
-    return jax.jit(init), train_chunk, q_net, optimizer
+    return jax.jit(init), train_chunk
 
 
 # ----------------------------------------------------------------------------------------------
@@ -479,6 +484,7 @@ class Selector:
     experts: str
     expert_speed: float
     expert_files: list
+    map_seeds: tuple[int, ...]  # terrain seeds it trained on
 
     def q_values(self, obs):
         return MLP(self.q_hidden, len(TIERS)).apply({"params": self.params}, normalize(self.normalizer, obs))
@@ -493,11 +499,13 @@ def load_selector(path) -> Selector:
         raise CheckpointError(f"{path} maps {net['obs_size']} observations to speeds {net['actions']}; "
                               f"this code uses {OBS_SIZE} -> {list(TIERS)}")
     norm = payload["normalizer"]
+    saved = json.loads(payload["args"])
     return Selector(params=jax.tree.map(jnp.asarray, payload["q_params"]),
                     normalizer=Normalizer(mean=jnp.asarray(norm["mean"]), var=jnp.asarray(norm["var"]),
                                           count=jnp.asarray(norm["count"])),
                     q_hidden=tuple(net["q_hidden"]), experts=payload["experts"],
-                    expert_speed=float(payload["expert_speed"]), expert_files=json.loads(payload["expert_files"]))
+                    expert_speed=float(payload["expert_speed"]), expert_files=json.loads(payload["expert_files"]),
+                    map_seeds=training_map_seeds(saved["terrain_seed"], saved["num_maps"]))
 
 
 def restore(path, args: Args, ts: TrainState, files: list[dict], env_params) -> tuple[TrainState, dict]:
@@ -595,7 +603,7 @@ def train(args: Args) -> Path:
     speeds = TIERS if args.experts == "four" else (terrain_lib.tier_row(args.expert_speed).speed,)
     experts, actor_hidden, files = load_experts(args.expert_dir, speeds)
     env, env_params = make_maps(args)
-    init, train_chunk, q_net, _ = make_train(args, env, actor_hidden)
+    init, train_chunk = make_train(args, env, actor_hidden)
     t0 = time.time()
     ts = init(jax.random.PRNGKey(args.seed), env_params)
     env_steps, wall_before = 0, 0.0
@@ -674,7 +682,7 @@ def greedy_choices(args: Args, env, env_params, experts, actor_hidden, ts: Train
     n = args.num_maps * max(1, args.report_episodes // args.num_maps)
     report = dataclasses.replace(args, num_envs=n, buffer_size=n, iterations=1, learning_starts=10**9,
                                  iterations_per_chunk=1, epsilon_start=0.0, epsilon_end=0.0)
-    init, chunk, _, _ = make_train(report, env, actor_hidden)
+    init, chunk = make_train(report, env, actor_hidden)
     rts = init(jax.random.PRNGKey(args.seed + 12345), env_params)
     copy = lambda tree: jax.tree.map(jnp.copy, tree)  # noqa: E731  (the chunk donates its input)
     rts = rts.replace(q_params=copy(ts.q_params), target_params=copy(ts.q_params), normalizer=copy(ts.normalizer))

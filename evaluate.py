@@ -436,10 +436,14 @@ def figure5(args: Args, env, step_terrain, plan: Plan, trace: dict, step_x: floa
 # Main
 # ----------------------------------------------------------------------------------------------
 
-def load_selector(path, experts_kind: str, command: str) -> ddqn_speed.Selector:
+def load_selector(path, experts_kind: str, command: str, seeds) -> ddqn_speed.Selector:
+    """A selector of the right kind that never trained on an evaluation map."""
     sel = ddqn_speed.load_selector(require(path, command))
     if sel.experts != experts_kind:
         raise CheckpointError(f"{path} is a selector over '{sel.experts}' experts, expected '{experts_kind}'")
+    seen = sorted(set(sel.map_seeds) & set(seeds))
+    if seen:
+        raise EnvError(f"evaluation seeds {seen} were training maps of {path}")
     return sel
 
 
@@ -452,14 +456,13 @@ def evaluate(args: Args) -> dict:
     sels, q_hidden = {}, {}
     if 5 in args.methods:
         s = load_selector(args.selector_single, "single", "python ddqn_speed.py --experts single --expert-speed 2.5 "
-                                                          f"--out-dir {Path(args.selector_single).parent}")
+                                                          f"--out-dir {Path(args.selector_single).parent}", args.seeds)
         sels["single"], q_hidden["single"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector single"] = sha256(args.selector_single)
     if 6 in args.methods:
-        s = load_selector(args.selector_four, "four", f"python ddqn_speed.py --out-dir {Path(args.selector_four).parent}")
+        s = load_selector(args.selector_four, "four", f"python ddqn_speed.py --out-dir {Path(args.selector_four).parent}", args.seeds)
         sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector four"] = sha256(args.selector_four)
-    check_seeds(args)
 
     cfg = eval_env_config()
     env, first = go1_env.make_env(cfg, seed=args.seeds[0])
@@ -507,16 +510,6 @@ def evaluate(args: Args) -> dict:
         speed_report(args, out)
     print(f"wrote {out}/ in {time.time() - t0:.0f} s")
     return results
-
-
-def check_seeds(args: Args) -> None:
-    """Refuse evaluation seeds that a shipped selector trained on."""
-    for path in (args.selector_four, args.selector_single):
-        if Path(path).is_file():
-            saved = json.loads(ppo_expert.read_blob(path)["args"])
-            seeds = {saved["terrain_seed"] * saved["num_maps"] + k for k in range(saved["num_maps"])}
-            if seeds & set(args.seeds):
-                raise EnvError(f"evaluation seeds {sorted(seeds & set(args.seeds))} were training maps of {path}")
 
 
 def speed_report(args: Args, out: Path) -> None:

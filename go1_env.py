@@ -317,6 +317,15 @@ def reward_action_rate(last_action, action):
 REWARD_TERMS = tuple(f.name for f in dataclasses.fields(RewardScales))
 
 
+EPISODE_METRICS = ("episode/done", "episode/return", "episode/length", "episode/fell", "episode/level",
+                   "speed/forward", "speed/command")
+
+
+def zero_metrics(shape) -> dict:
+    """The State.metrics dict (reward/<term> and episode statistics), zeros of `shape`."""
+    return {k: jnp.zeros(shape) for k in [f"reward/{t}" for t in REWARD_TERMS] + list(EPISODE_METRICS)}
+
+
 def update_air_time(air_time, last_contact, contact, dt):
     """legged_gym's foot contact filter: returns (air time incl. this step, first contact, new air
     time, filtered contact). A foot is in contact if it touches now or touched last step."""
@@ -490,8 +499,7 @@ class Go1Env:
         command = command.at[2].set(self.heading_command(yaw, qpos))
         zeros12 = jnp.zeros(NUM_ACTIONS)
         obs = self.observe(params, qpos, qvel, command, zeros12, k_obs)
-        metrics = {f"reward/{n}": jnp.zeros(()) for n in REWARD_TERMS}
-        metrics.update(self._episode_metrics_zero())
+        metrics = zero_metrics(())
         return State(
             data=data, obs=obs, final_obs=obs, reward=jnp.zeros(()),
             terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool),
@@ -500,12 +508,6 @@ class Go1Env:
             torques=zeros12, step_count=jnp.zeros((), jnp.int32), tile=tile.astype(jnp.int32),
             spawn_xy=xy, ep_return=jnp.zeros(()), key=key, metrics=metrics,
         )
-
-    @staticmethod
-    def _episode_metrics_zero():
-        z = jnp.zeros(())
-        return {"episode/done": z, "episode/return": z, "episode/length": z, "episode/fell": z,
-                "episode/level": z, "speed/forward": z, "speed/command": z}
 
     def reset_where(self, params: EnvParams, state: State, mask: jax.Array) -> State:
         """Reset the episode if mask (a [] bool); the train layout's curriculum moves the level."""
@@ -671,8 +673,7 @@ def expand_state(params: EnvParams, compact: dict) -> State:
     n = compact["obs"].shape[0]
     data = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params.data0)
     data = data.replace(**{f: jnp.asarray(compact[f"data.{f}"]) for f in _DATA_FIELDS})
-    metrics = {f"reward/{t}": jnp.zeros(n) for t in REWARD_TERMS}
-    metrics.update({k: jnp.zeros(n) for k in Go1Env._episode_metrics_zero()})
+    metrics = zero_metrics((n,))
     return State(data=data, metrics=metrics, **{f: jnp.asarray(compact[f]) for f in _STATE_FIELDS})
 
 

@@ -117,3 +117,13 @@ def test_missing_checkpoint_names_the_file_and_command(tmp_path):
     assert len(msg) == 1 and "Traceback" not in run.stderr, run.stderr
     assert str(tmp_path / "nothing" / "0.5" / "checkpoint.msgpack") in msg[0]
     assert "python ppo_expert.py --speed 0.5" in msg[0]
+
+
+def test_a_selector_is_refused_on_its_own_training_maps(random_checkpoints):
+    path = random_checkpoints / "selectors/four/checkpoint.msgpack"
+    sel = evaluate.load_selector(path, "four", "unused", seeds=(1000, 1001))
+    assert sel.map_seeds == (0,)  # trained with terrain_seed 0 on one map
+    with pytest.raises(go1_env.EnvError, match=r"evaluation seeds \[0\] were training maps"):
+        evaluate.load_selector(path, "four", "unused", seeds=(0, 1000))
+    with pytest.raises(ppo_expert.CheckpointError, match="over 'four' experts, expected 'single'"):
+        evaluate.load_selector(path, "single", "unused", seeds=(1000,))
