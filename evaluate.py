@@ -87,6 +87,12 @@ class Args:
     """Episodes per expert for --track-speed."""
     chunks: int = 5
     """The 25 decisions run in this many compiled calls, with progress between them."""
+    noise_level: float = 1.0
+    """Observation noise, in units of the training noise (legged_gym's noise scales): 1.0 = the sensor
+    model every expert and selector trained with; 0 = exact observations. The selectors are far from
+    robust to exact observations (README, "Observation noise at evaluation")."""
+    noise_seed: int = 0
+    """Seed of the observation noise; robot (map, route) draws the same noise key under every method."""
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in METHODS]
@@ -99,12 +105,15 @@ class Args:
             raise EnvError(f"--episodes {self.episodes}: the 7x7 grid has 1-7 routes per map")
         if DECISIONS % self.chunks:
             raise EnvError(f"--chunks {self.chunks} must divide the {DECISIONS} decisions")
+        if self.noise_level < 0:
+            raise EnvError(f"--noise-level {self.noise_level} must be >= 0")
 
 
-def eval_env_config() -> EnvConfig:
-    """The evaluation env: eval layout, no noise, no auto-reset, facing +x at the tile centre."""
+def eval_env_config(noise_level: float = 1.0) -> EnvConfig:
+    """The evaluation env: eval layout, training sensor noise unless told otherwise, no auto-reset,
+    facing +x at the tile centre."""
     return EnvConfig(tier=3.5, terrain=TerrainConfig(layout="eval", seed=terrain_lib.EVAL_SEEDS[0]),
-                     noise_level=0.0, auto_reset=False, random_heading=False, spawn_jitter=0.0,
+                     noise_level=noise_level, auto_reset=False, random_heading=False, spawn_jitter=0.0,
                      curriculum=False, command_curriculum=False)
 
 
@@ -143,7 +152,8 @@ def make_plan(methods, episodes) -> Plan:
     return Plan(method=method, route=np.array([r for _, r in rows]), fixed=fixed, selector=selector, expert=expert)
 
 
-def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, chunk_decisions: int):
+def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, chunk_decisions: int,
+                 noise_seed: int = 0):
     """Compiled (init, chunk): init places the robots; chunk runs `chunk_decisions` decisions."""
     over = ddqn_speed.over_maps
     speeds = jnp.asarray(TIERS)
@@ -165,8 +175,13 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
     def init(params):
         def one(p, route, key):
             return env.reset_to(p, key, jnp.array([0, route]), 0.0, 0.0)
-        keys = jnp.zeros((plan.route.size, 2), jnp.uint32)  # no randomness: no noise, no jitter
-        return jax.vmap(lambda p: jax.vmap(one, (None, 0, 0))(p, jnp.asarray(plan.route), keys))(params)
+        # the only randomness is the observation noise: robot (map, route) gets the same key under
+        # every method, so that the methods meet the same noise as long as their states agree
+        base = jax.random.PRNGKey(noise_seed)
+        n_maps = params.heights.shape[0]
+        keys = jax.vmap(lambda m: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, m), r))(
+            jnp.asarray(plan.route)))(jnp.arange(n_maps))
+        return jax.vmap(lambda p, k: jax.vmap(one, (None, 0, 0))(p, jnp.asarray(plan.route), k))(params, keys)
 
     step = over(env.step, (None, 0, 0))
     type_under = over(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
@@ -247,7 +262,8 @@ def summarise(plan: Plan, dist, fell, fall_type, by_type) -> dict:
 
 def write_table(results: dict, out: Path, meta: dict) -> str:
     lines = [f"Table 4: distance walked forward in 10 s, mean +- std over {meta['maps']} evaluation maps "
-             f"(seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), {meta['routes_per_map']} routes per map.", "",
+             f"(seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), {meta['routes_per_map']} routes per map, "
+             f"observation noise {meta.get('noise_level', 0.0):g} x training noise.", "",
              "| Method | Control method | Paper (m) | Ours (m) | Ours - paper (m) | Falls |",
              "|---|---|---|---|---|---|"]
     for m, r in results.items():
@@ -464,7 +480,7 @@ def evaluate(args: Args) -> dict:
         sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector four"] = sha256(args.selector_four)
 
-    cfg = eval_env_config()
+    cfg = eval_env_config(args.noise_level)
     env, first = go1_env.make_env(cfg, seed=args.seeds[0])
     params = [first] + [env.make_params(terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s)))
                         for s in args.seeds[1:]]
@@ -479,7 +495,7 @@ def evaluate(args: Args) -> dict:
     print(f"Table 4: methods {list(args.methods)} x {len(args.seeds)} maps x {args.episodes} routes = "
           f"{plan.route.size * len(args.seeds)} robots{' + the Figure 5 step map' if args.figures else ''}, "
           f"{jax.devices()[0].platform}")
-    start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, DECISIONS // args.chunks)
+    start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, DECISIONS // args.chunks, args.noise_seed)
     carry = start(params)
     start_x = np.asarray(carry[0].data.qpos[..., 0])  # [maps, R] spawn points
     traces = []
@@ -496,7 +512,7 @@ def evaluate(args: Args) -> dict:
     ne = len(args.seeds)
     results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne])
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),
-            "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,
+            "noise_level": args.noise_level, "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,
             "wall_time_s": round(time.time() - t0, 1)}
     text = write_table(results, out, meta)
     plot_table(results, out / "table4.png")

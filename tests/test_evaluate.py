@@ -56,6 +56,24 @@ def test_bad_methods_and_seeds_are_refused():
         evaluate.Args(methods=(7,))
     with pytest.raises(go1_env.EnvError, match="training seeds"):
         evaluate.Args(seeds=(3, 1000))
+    with pytest.raises(go1_env.EnvError, match="noise-level"):
+        evaluate.Args(noise_level=-0.5)
+
+
+def test_every_method_meets_the_same_observation_noise():
+    """Robot (map, route) draws the same noise under every method; maps and routes draw their own."""
+    plan = evaluate.make_plan((1, 6), 2)
+    first_obs = {}
+    for level in (1.0, 0.0):
+        env, one_map = go1_env.make_env(evaluate.eval_env_config(level), seed=1000)
+        start, _ = evaluate.make_rollout(env, plan, (16,), {}, 1, noise_seed=3)
+        first_obs[level] = np.asarray(start(ddqn_speed.stack_params([one_map, one_map]))[0].obs)  # [2, R, 235]
+    noisy, exact = first_obs[1.0], first_obs[0.0]
+    np.testing.assert_array_equal(noisy[:, plan.method == 1], noisy[:, plan.method == 6])
+    assert not np.allclose(noisy[0], noisy[1])  # the same terrain twice, two noise draws
+    assert not np.allclose(noisy[0, 0], noisy[0, 1])  # two routes of one map
+    np.testing.assert_array_equal(exact[0], exact[1])
+    assert 0.0 < np.abs(noisy - exact).max() < 1.0
 
 
 # -- a tiny end-to-end run on random checkpoints ------------------------------------------------

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The command that trained the shipped selectors on one GPU: both side by side over the experts in
+# runs/ppo_<speed> (left there by scripts/gpu_experts.sh), each stopped with SIGTERM after SECONDS
+# at the latest (ddqn_speed.py checkpoints and exits on it).
+#   usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES_PER_ITERATION] [SECONDS]
+# With $OUT set, each selector's files are packed into $OUT/selector_<four|single>.tar.
+set -uo pipefail
+iters=${1:?usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES] [SECONDS]}
+envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}
+export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
+       XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
+for s in 0.5 1.5 2.5 3.5; do
+  src=runs/ppo_$s/checkpoint.msgpack; [ -f $src ] || src=assets/experts/$s/checkpoint.msgpack
+  mkdir -p runs/experts/$s && cp $src runs/experts/$s/
+done
+for m in four single; do
+  timeout -s TERM -k 60 $secs python3 ddqn_speed.py --experts $m --expert-speed 2.5 --expert-dir runs/experts \
+      --num-envs $envs --iterations $iters --updates-per-iteration $updates --out-dir runs/sel_$m > runs/sel_$m.log 2>&1 &
+done
+wait
+for m in four single; do
+  cp runs/sel_$m.log runs/sel_$m/train.log
+  [ -n "${OUT:-}" ] && tar -cf $OUT/selector_$m.tar -C runs/sel_$m checkpoint.msgpack log.csv curve.png choices.md choices.png train.log
+  tail -3 runs/sel_$m.log
+done
