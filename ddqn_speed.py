@@ -25,7 +25,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import sys
 import textwrap
 import time
@@ -236,6 +235,11 @@ def replay_sample(buf: Replay, key, batch: int) -> dict:
 # Experts: loaded with the PPO loader, stacked, applied per robot
 # ----------------------------------------------------------------------------------------------
 
+def file_sha256(path) -> str:
+    """Hex sha256 of a whole file: names the exact checkpoint a selector or a table came from."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def expert_path(expert_dir, speed) -> Path:
     return Path(expert_dir) / f"{speed}" / "checkpoint.msgpack"
 
@@ -250,7 +254,7 @@ def load_experts(expert_dir, speeds) -> tuple[Experts, tuple[int, ...], list[dic
                                   f"`python ppo_expert.py --speed {speed} --out-dir {path.parent}`")
         policies.append(ppo_expert.load_policy(path, expect_tier=speed))
         files.append({"speed": speed, "path": str(path),
-                      "sha256": hashlib.sha256(path.read_bytes()).hexdigest()})
+                      "sha256": file_sha256(path)})
     hidden = {p.actor_hidden for p in policies}
     if len(hidden) != 1:
         raise CheckpointError(f"experts have different network widths {sorted(hidden)}; they must match to be stacked")
@@ -490,10 +494,16 @@ class Selector:
         return MLP(self.q_hidden, len(TIERS)).apply({"params": self.params}, normalize(self.normalizer, obs))
 
 
-def load_selector(path) -> Selector:
+def read_selector_blob(path) -> dict:
+    """The checkpoint's payload, refused unless it is a selector checkpoint."""
     payload = ppo_expert.read_blob(path)
     if payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} has format {payload.get('format')!r}, expected {FORMAT!r}")
+    return payload
+
+
+def load_selector(path) -> Selector:
+    payload = read_selector_blob(path)
     net = json.loads(payload["net"])
     if net["obs_size"] != OBS_SIZE or tuple(net["actions"]) != TIERS:
         raise CheckpointError(f"{path} maps {net['obs_size']} observations to speeds {net['actions']}; "
@@ -509,9 +519,7 @@ def load_selector(path) -> Selector:
 
 
 def restore(path, args: Args, ts: TrainState, files: list[dict], env_params) -> tuple[TrainState, dict]:
-    payload = ppo_expert.read_blob(path)
-    if payload.get("format") != FORMAT:
-        raise CheckpointError(f"{path} has format {payload.get('format')!r}, expected {FORMAT!r}")
+    payload = read_selector_blob(path)
     saved_args = json.loads(payload["args"])
     diff = [f"{k}: {saved_args.get(k)} vs {v}" for k, v in
             (("experts", args.experts), ("q_hidden", list(args.q_hidden)), ("num_envs", args.num_envs),
@@ -634,8 +642,7 @@ def train(args: Args) -> Path:
             print(f"first chunk (compile + run): {dt:.1f} s")
             first = False
         learned = np.arange(it, it + args.iterations_per_chunk) >= args.learning_starts
-        bad_q = not all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(new_ts.q_params))
-        if bad_q or not np.isfinite(metrics["losses/td_loss"][learned]).all():
+        if not bool(ppo_expert.all_finite(new_ts.q_params)) or not np.isfinite(metrics["losses/td_loss"][learned]).all():
             sys.exit(f"error: NaN in the TD loss or Q-network during iterations {it}..{it + args.iterations_per_chunk - 1}; "
                      f"training stopped, last good checkpoint: {saved or 'none written yet'}")
         ts = new_ts
@@ -650,11 +657,7 @@ def train(args: Args) -> Path:
                     row[f"choice/{name}/{s}"] = float(metrics["choices"][i][k][j] / tot)
             rows.append(row)
         it += args.iterations_per_chunk
-        with open(csv_path.with_suffix(".tmp"), "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[-1].keys()))
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(csv_path.with_suffix(".tmp"), csv_path)
+        ppo_expert.write_csv(csv_path, rows)
         r = rows[-1]
         eta = (n_iters - it) * steps_per_iter / sps
         print(f"it {it:4d}/{n_iters} | eps {r['charts/epsilon']:.2f} | return {r['charts/episodic_return']:6.2f} | "

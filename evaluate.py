@@ -22,9 +22,7 @@ frames when an offscreen OpenGL is available, and commanded vs actual speed).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import hashlib
 import json
 import os
 import subprocess
@@ -122,10 +120,6 @@ def require(path, command: str) -> Path:
     if not path.is_file():
         raise CheckpointError(f"missing checkpoint {path}: make it with `{command}`")
     return path
-
-
-def sha256(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -307,22 +301,13 @@ def plot_table(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _curve(ax, csv_path: Path, title: str, column="charts/episodic_return", window=50):
+def _curve(ax, csv_path: Path, title: str):
     if not csv_path.is_file():
         ax.text(0.5, 0.5, f"no log at\n{csv_path}", ha="center", va="center", transform=ax.transAxes)
         ax.set_title(title)
         return
-    rows = list(csv.DictReader(open(csv_path)))
-    x = np.array([float(r["iteration"]) for r in rows])
-    y = np.array([float(r[column]) if r[column] not in ("", "nan") else np.nan for r in rows])
-    ok = np.isfinite(y)
-    x, y = x[ok], y[ok]
-    ax.plot(x, y, color="tab:blue", alpha=0.3, lw=1)
-    if len(y) >= 2:
-        w = min(window, len(y))
-        ax.plot(x[w - 1:], np.convolve(y, np.ones(w) / w, mode="valid"), color="tab:blue", lw=2)
+    ppo_expert.draw_curve(ax, csv_path)
     ax.set(title=title, xlabel="iteration (the paper's 'episode')", ylabel="mean episode reward")
-    ax.grid(alpha=0.3)
 
 
 def figure4(args: Args, out: Path) -> None:
@@ -399,10 +384,7 @@ def figure5(args: Args, env, step_terrain, plan: Plan, trace: dict, step_x: floa
     if len(rows) < 2:
         return "figure 5 needs methods 4 and 6"
     t = np.arange(trace["speed"].shape[0]) * env.cfg.ctrl_dt
-    model = env.mj_model
-    import copy as _copy
-    model = _copy.copy(model)
-    terrain_lib.write_heights(model, step_terrain)
+    model = env.mj_model_for(step_terrain)
     picks, notes = {}, []
     for m, r in rows.items():
         qpos = trace["qpos"][:, -1, r]  # the step map is the last map of the batch
@@ -474,11 +456,11 @@ def evaluate(args: Args) -> dict:
         s = load_selector(args.selector_single, "single", "python ddqn_speed.py --experts single --expert-speed 2.5 "
                                                           f"--out-dir {Path(args.selector_single).parent}", args.seeds)
         sels["single"], q_hidden["single"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
-        checkpoints["selector single"] = sha256(args.selector_single)
+        checkpoints["selector single"] = ddqn_speed.file_sha256(args.selector_single)
     if 6 in args.methods:
         s = load_selector(args.selector_four, "four", f"python ddqn_speed.py --out-dir {Path(args.selector_four).parent}", args.seeds)
         sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
-        checkpoints["selector four"] = sha256(args.selector_four)
+        checkpoints["selector four"] = ddqn_speed.file_sha256(args.selector_four)
 
     cfg = eval_env_config(args.noise_level)
     env, first = go1_env.make_env(cfg, seed=args.seeds[0])

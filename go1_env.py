@@ -369,13 +369,19 @@ class Go1Env:
         self.command_scale = np.array([2.0, 2.0, 0.25], dtype=np.float32)
 
     # -- params -------------------------------------------------------------------------------
+    def mj_model_for(self, terrain: terrain_lib.Terrain) -> mujoco.MjModel:
+        """A copy of the env's MuJoCo model with `terrain`'s heights (the env's own model, of the map
+        it was built with, is left alone)."""
+        m = copy.copy(self.mj_model)
+        terrain_lib.write_heights(m, terrain)
+        return m
+
     def make_params(self, terrain: terrain_lib.Terrain) -> EnvParams:
         """EnvParams for a map of this env's layout (any seed): same shapes, same compiled code."""
         if terrain.heights.shape != self.terrain_shape or terrain.tile_types.shape != self.tiles_shape:
             raise EnvError(f"terrain of {terrain.heights.shape} vertices / {terrain.tile_types.shape} "
                            f"tiles does not fit this env's {self.terrain_shape} / {self.tiles_shape}")
-        m = copy.copy(self.mj_model)  # leave the env's own model (the map it was built with) alone
-        terrain_lib.write_heights(m, terrain)
+        m = self.mj_model_for(terrain)
         device = jax.local_devices()[0]  # in a multi-process run jax.devices()[0] may be another process's
         model = mjx.put_model(m, impl="jax", device=device)
         xmin, xmax, ymin, ymax = terrain.extent

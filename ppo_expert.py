@@ -689,32 +689,48 @@ def _env_config_kwargs(saved: dict) -> dict:
 # Host loop: logging, checkpoints, progress
 # ----------------------------------------------------------------------------------------------
 
-def plot_curve(csv_path: Path, png_path: Path, title: str, column: str = "charts/episodic_return",
-               window: int = 50, xlabel: str = "iteration") -> None:
-    """The paper's Figure 4 style: the per-iteration value (light) and its 50-point moving average (dark)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def draw_curve(ax, csv_path: Path, column: str = "charts/episodic_return", window: int = 50,
+               legend: bool = False) -> None:
+    """The paper's Figure 4 style on `ax`: the per-iteration value (light) and its moving average (dark)."""
     rows = list(csv.DictReader(open(csv_path)))
-    if not rows:
-        return
     x = np.array([float(r["iteration"]) for r in rows])
     y = np.array([float(r[column]) if r[column] not in ("", "nan") else np.nan for r in rows])
     ok = np.isfinite(y)
     x, y = x[ok], y[ok]
-    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
-    ax.plot(x, y, color="tab:blue", alpha=0.3, lw=1, label="per iteration")
+    ax.plot(x, y, color="tab:blue", alpha=0.3, lw=1, label="per iteration" if legend else None)
     if len(y) >= 2:
         w = min(window, len(y))
         ma = np.convolve(y, np.ones(w) / w, mode="valid")
-        ax.plot(x[w - 1:], ma, color="tab:blue", lw=2, label=f"{w}-iteration moving average")
-    ax.set(xlabel=xlabel, ylabel=column.split("/")[-1].replace("_", " "), title=title)
+        ax.plot(x[w - 1:], ma, color="tab:blue", lw=2, label=f"{w}-iteration moving average" if legend else None)
     ax.grid(alpha=0.3)
+
+
+def plot_curve(csv_path: Path, png_path: Path, title: str, column: str = "charts/episodic_return",
+               window: int = 50, xlabel: str = "iteration") -> None:
+    """`draw_curve` of one CSV column as a PNG of its own."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not next(csv.DictReader(open(csv_path)), None):
+        return
+    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
+    draw_curve(ax, csv_path, column, window, legend=True)
+    ax.set(xlabel=xlabel, ylabel=column.split("/")[-1].replace("_", " "), title=title)
     ax.legend()
     fig.tight_layout()
     fig.savefig(png_path)
     plt.close(fig)
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """All rows so far, written to a temp file and renamed (a crash never leaves half a log)."""
+    path = Path(path)
+    with open(path.with_suffix(".tmp"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[-1].keys()))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(path.with_suffix(".tmp"), path)
 
 
 def install_stop_handler() -> list:
@@ -806,11 +822,7 @@ def train(args: Args) -> Path:
             rows.append(row)
         it += args.iterations_per_chunk
         if main_process:
-            with open(csv_path.with_suffix(".tmp"), "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=list(rows[-1].keys()))
-                w.writeheader()
-                w.writerows(rows)
-            os.replace(csv_path.with_suffix(".tmp"), csv_path)
+            write_csv(csv_path, rows)
         wall = wall_before + time.time() - t0
         r = rows[-1]
         eta = (n_iters - it) * args.batch_size / sps
