@@ -660,9 +660,10 @@ def train(args: Args) -> Path:
         ppo_expert.write_csv(csv_path, rows)
         r = rows[-1]
         eta = (n_iters - it) * steps_per_iter / sps
+        td = f"{r['losses/td_loss']:.4f}" if np.isfinite(r["losses/td_loss"]) else "- (learning starts later)"
         print(f"it {it:4d}/{n_iters} | eps {r['charts/epsilon']:.2f} | return {r['charts/episodic_return']:6.2f} | "
               f"R/decision {r['charts/decision_reward']:.3f} | speed {r['speed/forward']:.2f} m/s | "
-              f"falls {r['episode/fall_rate']:.3f} | td {r['losses/td_loss']:.4f} | SPS {sps:,.0f} | "
+              f"falls {r['episode/fall_rate']:.3f} | td {td} | SPS {sps:,.0f} | "
               f"ETA {ppo_expert._fmt_eta(eta)}", flush=True)
         wall = wall_before + time.time() - t0
         if time.time() - last_ckpt > args.checkpoint_every_s or it >= n_iters or stop:

@@ -91,6 +91,10 @@ class Args:
     robust to exact observations (README, "Observation noise at evaluation")."""
     noise_seed: int = 0
     """Seed of the observation noise; robot (map, route) draws the same noise key under every method."""
+    difficulty: tuple[float, float] = (0.0, 1.0)
+    """Range of the evaluation tiles' difficulty, uniform per tile: (0, 1) = the range the experts'
+    curricula span (the paper's test tiles, the default); (1, 1) = every tile at its Table 2 row's
+    full heights. The maps' tile types and tiers stay the same (README, "Tile difficulty")."""
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in METHODS]
@@ -105,12 +109,16 @@ class Args:
             raise EnvError(f"--chunks {self.chunks} must divide the {DECISIONS} decisions")
         if self.noise_level < 0:
             raise EnvError(f"--noise-level {self.noise_level} must be >= 0")
+        lo, hi = self.difficulty
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise EnvError(f"--difficulty {lo:g} {hi:g}: needs 0 <= low <= high <= 1")
 
 
-def eval_env_config(noise_level: float = 1.0) -> EnvConfig:
-    """The evaluation env: eval layout, training sensor noise unless told otherwise, no auto-reset,
-    facing +x at the tile centre."""
-    return EnvConfig(tier=3.5, terrain=TerrainConfig(layout="eval", seed=terrain_lib.EVAL_SEEDS[0]),
+def eval_env_config(noise_level: float = 1.0, difficulty: tuple[float, float] = (0.0, 1.0)) -> EnvConfig:
+    """The evaluation env: eval layout (tile difficulty drawn over [0, 1] unless told otherwise), training
+    sensor noise unless told otherwise, no auto-reset, facing +x at the tile centre."""
+    terrain = TerrainConfig(layout="eval", seed=terrain_lib.EVAL_SEEDS[0], eval_difficulty=tuple(difficulty))
+    return EnvConfig(tier=3.5, terrain=terrain,
                      noise_level=noise_level, auto_reset=False, random_heading=False, spawn_jitter=0.0,
                      curriculum=False, command_curriculum=False)
 
@@ -234,9 +242,22 @@ def route_distance(start_x, x, alive) -> np.ndarray:
     return np.take_along_axis(x, stop[None], axis=0)[0] - start_x
 
 
-def summarise(plan: Plan, dist, fell, fall_type, by_type) -> dict:
-    """Per-method statistics; dist etc. are [maps, R] for the evaluation maps only."""
+def command_use(command, alive) -> tuple[np.ndarray, np.ndarray]:
+    """Mean commanded speed of each robot over the steps it walked, [...], and the share of those
+    steps at each tier speed, [..., 4]. command, alive [T, ...]: the command of step t, and whether
+    the robot was still walking after step t."""
+    walking = np.concatenate([np.ones_like(alive[:1]), alive[:-1]], axis=0)  # before step t
+    n = np.maximum(walking.sum(axis=0), 1)
+    mean = (command * walking).sum(axis=0) / n
+    share = np.stack([((np.abs(command - s) < 1e-3) & walking).sum(axis=0) / n for s in TIERS], axis=-1)
+    return mean, share
+
+
+def summarise(plan: Plan, dist, fell, fall_type, by_type, command=None, alive=None) -> dict:
+    """Per-method statistics; dist etc. are [maps, R] for the evaluation maps only; command and
+    alive [T, maps, R], when given, add the mean command and each tier's share of the walked steps."""
     out = {}
+    mean_cmd, share = command_use(command, alive) if command is not None else (None, None)
     for m in sorted(set(plan.method.tolist())):
         cols = plan.method == m
         per_map = dist[:, cols].mean(axis=1)  # mean over the routes of each map
@@ -251,18 +272,28 @@ def summarise(plan: Plan, dist, fell, fall_type, by_type) -> dict:
             "std_over_routes_m": float(routes.std()), "routes": int(routes.size),
             "falls": int(fell[:, cols].sum()), "per_map_m": per_map.tolist(), "per_type": types,
         }
+        if mean_cmd is not None:
+            out[m]["mean_command_mps"] = float(mean_cmd[:, cols].mean())
+            out[m]["command_share"] = {str(t): float(v) for t, v in zip(TIERS, share[:, cols].mean(axis=(0, 1)))}
     return out
+
+
+def _difficulty_text(difficulty) -> str:
+    lo, hi = difficulty
+    return f", every tile at difficulty {lo:g}" if lo == hi else f", tile difficulty uniform in [{lo:g}, {hi:g}]"
 
 
 def write_table(results: dict, out: Path, meta: dict) -> str:
     lines = [f"Table 4: distance walked forward in 10 s, mean +- std over {meta['maps']} evaluation maps "
              f"(seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), {meta['routes_per_map']} routes per map, "
-             f"observation noise {meta.get('noise_level', 0.0):g} x training noise.", "",
-             "| Method | Control method | Paper (m) | Ours (m) | Ours - paper (m) | Falls |",
-             "|---|---|---|---|---|---|"]
+             f"observation noise {meta.get('noise_level', 0.0):g} x training noise"
+             + _difficulty_text(meta.get("difficulty", (0.0, 1.0))) + ".", "",
+             "| Method | Control method | Paper (m) | Ours (m) | Ours - paper (m) | Falls | Mean command (m/s) |",
+             "|---|---|---|---|---|---|---|"]
     for m, r in results.items():
+        cmd = f"{r['mean_command_mps']:.2f}" if "mean_command_mps" in r else "-"
         lines.append(f"| {m} | {r['description']} | {r['paper_m']:.1f} | {r['mean_m']:.1f} +- {r['std_over_maps_m']:.1f} | "
-                     f"{r['mean_m'] - r['paper_m']:+.1f} | {r['falls']} / {r['routes']} |")
+                     f"{r['mean_m'] - r['paper_m']:+.1f} | {r['falls']} / {r['routes']} | {cmd} |")
     best = max(results.values(), key=lambda r: r["mean_m"])
     lines += ["", f"Best: method {best['method']} ({best['mean_m']:.1f} m). Checkpoints: " +
               ", ".join(f"{k} {v[:12]}" for k, v in meta["checkpoints"].items())]
@@ -462,7 +493,7 @@ def evaluate(args: Args) -> dict:
         sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector four"] = ddqn_speed.file_sha256(args.selector_four)
 
-    cfg = eval_env_config(args.noise_level)
+    cfg = eval_env_config(args.noise_level, args.difficulty)
     env, first = go1_env.make_env(cfg, seed=args.seeds[0])
     params = [first] + [env.make_params(terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s)))
                         for s in args.seeds[1:]]
@@ -492,9 +523,10 @@ def evaluate(args: Args) -> dict:
     trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
     dist = route_distance(start_x, trace["qpos"][..., 0], trace["alive"])
     ne = len(args.seeds)
-    results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne])
+    results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne],
+                        trace["command"][:, :ne], trace["alive"][:, :ne])
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),
-            "noise_level": args.noise_level, "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,
+            "noise_level": args.noise_level, "difficulty": list(args.difficulty), "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,
             "wall_time_s": round(time.time() - t0, 1)}
     text = write_table(results, out, meta)
     plot_table(results, out / "table4.png")

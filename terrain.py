@@ -121,6 +121,11 @@ class TerrainConfig:
     """Flat margin around the tile grid (m)."""
     eval_tiles: tuple[int, int] = (7, 7)
     """Tiles along (x, y) of the eval and flat layouts."""
+    eval_difficulty: tuple[float, float] = (0.0, 1.0)
+    """Range of the eval tiles' difficulty, drawn uniformly per tile. (0, 1), the default, spans the
+    experts' training curricula: the paper samples its test tiles from "the parameters used in
+    training" (§3). (1, 1) builds every tile at its row's full heights and slopes, a harder map.
+    Types and tiers do not depend on it: the same seed gives the same tiles."""
     train_levels: int = 5
     """Difficulty levels of the train layout (tiles along x); level l has difficulty l/(levels-1)."""
     train_columns: int = 10
@@ -138,6 +143,9 @@ class TerrainConfig:
             raise TerrainError(f"border {self.border} m: must be at least 2 m")
         if min(self.eval_tiles) < 1 or self.train_levels < 2 or self.train_columns < 1:
             raise TerrainError("the grid needs eval_tiles >= (1, 1), train_levels >= 2, train_columns >= 1")
+        lo, hi = self.eval_difficulty
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise TerrainError(f"eval_difficulty {tuple(self.eval_difficulty)}: needs 0 <= low <= high <= 1")
         if self.tile_size < 2 * max(r.platform for r in TABLE2.values()):
             raise TerrainError(f"tile_size {self.tile_size} m does not fit the {TABLE2[0.5].platform} m "
                                "spawn platform twice")
@@ -270,7 +278,11 @@ def _tile_plan(cfg: TerrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         kinds = np.repeat(PAPER_TYPES, proportion_counts(tx * ty))
         kinds = rng.permutation(kinds).reshape(tx, ty)
         tiers = rng.integers(0, len(TIERS), size=(tx, ty))
-        return kinds, tiers, np.ones((tx, ty))
+        lo, hi = cfg.eval_difficulty
+        # a stream of its own, so that the difficulty range leaves types and tiers unchanged
+        difficulty = np.random.default_rng([cfg.seed, 2]).uniform(lo, hi, size=(tx, ty)) if hi > lo \
+            else np.full((tx, ty), float(lo))
+        return kinds, tiers, difficulty
     # train: every tile uses the tier's row; difficulty grows along x, types repeat along y
     kinds = np.repeat(PAPER_TYPES, proportion_counts(ty))[None, :].repeat(tx, axis=0)
     tiers = np.full((tx, ty), tier_index(cfg.tier))

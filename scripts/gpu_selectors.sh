@@ -4,9 +4,11 @@
 # at the latest (ddqn_speed.py checkpoints and exits on it).
 #   usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES_PER_ITERATION] [SECONDS]
 # With $OUT set, each selector's files are packed into $OUT/selector_<four|single>.tar.
+# SELECTOR_ARGS (optional) is appended to both ddqn_speed.py command lines, e.g.
+# SELECTOR_ARGS="--env.terrain.eval-difficulty 1 1" for the full-difficulty maps of the shipped selectors.
 set -uo pipefail
 iters=${1:?usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES] [SECONDS]}
-envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}
+envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}; extra=${SELECTOR_ARGS:-}
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
        XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 for s in 0.5 1.5 2.5 3.5; do
@@ -15,7 +17,7 @@ for s in 0.5 1.5 2.5 3.5; do
 done
 for m in four single; do
   timeout -s TERM -k 60 $secs python3 ddqn_speed.py --experts $m --expert-speed 2.5 --expert-dir runs/experts \
-      --num-envs $envs --iterations $iters --updates-per-iteration $updates --out-dir runs/sel_$m > runs/sel_$m.log 2>&1 &
+      --num-envs $envs --iterations $iters --updates-per-iteration $updates --out-dir runs/sel_$m $extra > runs/sel_$m.log 2>&1 &
 done
 wait
 for m in four single; do

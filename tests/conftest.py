@@ -22,6 +22,7 @@ optionally recording the TrainState of each checkpoint).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import signal
@@ -125,7 +126,8 @@ def flat_params(eval_env, flat_terrain) -> go1_env.EnvParams:
 
 @pytest.fixture(scope="session")
 def eval_terrain() -> terrain_lib.Terrain:
-    return terrain_lib.make_terrain(EVAL_CFG.terrain)
+    """The eval layout with every tile at full difficulty, so each tile shows its row's parameters."""
+    return terrain_lib.make_terrain(dataclasses.replace(EVAL_CFG.terrain, eval_difficulty=(1.0, 1.0)))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -51,6 +51,15 @@ def test_plan_gives_every_method_the_same_routes():
     assert plan.selector[plan.method == 5].tolist() == [1, 1, 1] and plan.selector[plan.method == 6].tolist() == [2, 2, 2]
 
 
+def test_command_use_counts_only_the_steps_walked():
+    # two robots, four steps: the first walks all four, the second falls on its second step
+    command = np.array([[0.5, 3.5], [0.5, 2.5], [3.5, 0.5], [3.5, 0.5]])
+    alive = np.array([[True, True], [True, False], [True, False], [True, False]])
+    mean, share = evaluate.command_use(command, alive)
+    np.testing.assert_allclose(mean, [2.0, 3.0])  # (0.5+0.5+3.5+3.5)/4; (3.5+2.5)/2
+    np.testing.assert_allclose(share, [[0.5, 0.0, 0.0, 0.5], [0.0, 0.0, 0.5, 0.5]])
+
+
 def test_bad_methods_and_seeds_are_refused():
     with pytest.raises(go1_env.EnvError, match="methods are 1-6"):
         evaluate.Args(methods=(7,))
@@ -58,6 +67,8 @@ def test_bad_methods_and_seeds_are_refused():
         evaluate.Args(seeds=(3, 1000))
     with pytest.raises(go1_env.EnvError, match="noise-level"):
         evaluate.Args(noise_level=-0.5)
+    with pytest.raises(go1_env.EnvError, match="0 <= low <= high <= 1"):
+        evaluate.Args(difficulty=(1.0, 0.5))
 
 
 def test_every_method_meets_the_same_observation_noise():
@@ -122,6 +133,11 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
         assert np.isfinite(r["mean_m"]) and 0 <= r["falls"] <= 2
         # an untrained expert cannot walk 10 s at more than the fastest tier's speed
         assert -5.0 < r["mean_m"] < 35.0
+        shares = r["command_share"]
+        assert sum(shares.values()) == pytest.approx(1.0, abs=1e-6)
+        assert 0.5 - 1e-6 <= r["mean_command_mps"] <= 3.5 + 1e-6
+    assert data["methods"]["1"]["mean_command_mps"] == pytest.approx(0.5, abs=1e-6)
+    assert data["methods"]["4"]["command_share"]["3.5"] == pytest.approx(1.0)
     assert "| Method |" in (out / "breakdown.md").read_text()
     for png in ("table4.png", "figure4.png", "figure4_experts.png", "figure5.png"):
         assert (out / png).stat().st_size > 5000, png

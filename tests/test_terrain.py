@@ -82,6 +82,29 @@ def test_eval_layout_is_7x7_in_2_3_2_3(eval_terrain):
     assert t.extent == pytest.approx((-6.0, 62.0, -6.0, 62.0))
 
 
+def test_default_eval_difficulty_scales_each_full_tile(eval_terrain, tile_heights):
+    """The default map draws a difficulty d in [0, 1] per tile from its own stream: the same types,
+    tiers and cuboids as the full-difficulty map, and every tile's heights are d x the full tile's."""
+    full = eval_terrain
+    t = T.make_terrain(dataclasses.replace(full.config, eval_difficulty=T.TerrainConfig().eval_difficulty))
+    assert T.TerrainConfig().eval_difficulty == (0.0, 1.0)
+    np.testing.assert_array_equal(t.tile_types, full.tile_types)
+    np.testing.assert_array_equal(t.tile_tiers, full.tile_tiers)
+    np.testing.assert_array_equal(t.obstacle_counts, full.obstacle_counts)
+    d = t.tile_difficulty
+    assert d.min() >= 0.0 and d.max() <= 1.0 and np.ptp(d) > 0.5 and len(np.unique(d)) == d.size
+    for i in range(7):
+        for j in range(7):
+            np.testing.assert_allclose(tile_heights(t, i, j, closed=False), d[i, j] * tile_heights(full, i, j, closed=False),
+                                       atol=1e-5)
+    # a narrower range stays inside it; a point range is constant
+    mid = T.make_terrain(dataclasses.replace(full.config, eval_difficulty=(0.4, 0.6))).tile_difficulty
+    assert mid.min() >= 0.4 - 1e-6 and mid.max() <= 0.6 + 1e-6
+    half = T.make_terrain(dataclasses.replace(full.config, eval_difficulty=(0.5, 0.5)))
+    assert np.all(half.tile_difficulty == 0.5)
+    np.testing.assert_allclose(half.heights, 0.5 * full.heights, atol=1e-6)
+
+
 def test_train_layout_types_repeat_along_y_and_difficulty_grows_along_x(train_terrain):
     t = train_terrain
     assert t.tile_types.shape == (5, 10)
@@ -399,7 +422,8 @@ def test_tier_row_rejects_unknown_tier():
 
 @pytest.mark.parametrize("kwargs", [
     dict(horizontal_scale=0.2), dict(horizontal_scale=0.0), dict(tier=3.0), dict(border=1.0),
-    dict(tile_size=8.05), dict(tile_size=1.5),
+    dict(tile_size=8.05), dict(tile_size=1.5), dict(eval_difficulty=(0.6, 0.4)),
+    dict(eval_difficulty=(-0.1, 1.0)), dict(eval_difficulty=(0.0, 1.5)),
 ])
 def test_terrain_config_rejects_bad_values(kwargs):
     with pytest.raises(T.TerrainError):
