@@ -526,8 +526,8 @@ def evaluate(args: Args) -> dict:
     results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne],
                         trace["command"][:, :ne], trace["alive"][:, :ne])
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),
-            "noise_level": args.noise_level, "difficulty": list(args.difficulty), "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,
-            "wall_time_s": round(time.time() - t0, 1)}
+            "noise_level": args.noise_level, "difficulty": list(args.difficulty),
+            "device": jax.devices()[0].device_kind, "checkpoints": checkpoints, "wall_time_s": round(time.time() - t0, 1)}
     text = write_table(results, out, meta)
     plot_table(results, out / "table4.png")
     print()

@@ -418,8 +418,7 @@ def plot_terrain(terrain: Terrain, path: str) -> None:
             label = TERRAIN_TYPES[terrain.tile_types[i, j]]
             if terrain.tile_types[i, j] != FLAT:
                 label += f"\nrow {TIERS[terrain.tile_tiers[i, j]]}"
-                if terrain.config.layout == "train":
-                    label += f"\nd={terrain.tile_difficulty[i, j]:.2f}"
+                label += f"\nd={terrain.tile_difficulty[i, j]:.2f}"
             ax.text(x, y, label, ha="center", va="center", fontsize=7,
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", alpha=0.7, lw=0))
     edges_x = np.arange(tx + 1) * terrain.tile_size
