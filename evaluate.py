@@ -109,14 +109,15 @@ class Args:
             raise EnvError(f"--chunks {self.chunks} must divide the {DECISIONS} decisions")
         if self.noise_level < 0:
             raise EnvError(f"--noise-level {self.noise_level} must be >= 0")
-        lo, hi = self.difficulty
-        if not 0.0 <= lo <= hi <= 1.0:
-            raise EnvError(f"--difficulty {lo:g} {hi:g}: needs 0 <= low <= high <= 1")
+        try:  # the terrain config owns the range check
+            eval_env_config(self.noise_level, self.difficulty)
+        except TerrainError as e:
+            raise EnvError(f"--difficulty: {e}") from None
 
 
 def eval_env_config(noise_level: float = 1.0, difficulty: tuple[float, float] = (0.0, 1.0)) -> EnvConfig:
-    """The evaluation env: eval layout (tile difficulty drawn over [0, 1] unless told otherwise), training
-    sensor noise unless told otherwise, no auto-reset, facing +x at the tile centre."""
+    """The evaluation env: eval layout, the training sensor noise and tile difficulty drawn over [0, 1]
+    by default, no auto-reset, facing +x at the tile centre."""
     terrain = TerrainConfig(layout="eval", seed=terrain_lib.EVAL_SEEDS[0], eval_difficulty=tuple(difficulty))
     return EnvConfig(tier=3.5, terrain=terrain,
                      noise_level=noise_level, auto_reset=False, random_heading=False, spawn_jitter=0.0,
@@ -253,11 +254,11 @@ def command_use(command, alive) -> tuple[np.ndarray, np.ndarray]:
     return mean, share
 
 
-def summarise(plan: Plan, dist, fell, fall_type, by_type, command=None, alive=None) -> dict:
-    """Per-method statistics; dist etc. are [maps, R] for the evaluation maps only; command and
-    alive [T, maps, R], when given, add the mean command and each tier's share of the walked steps."""
+def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive) -> dict:
+    """Per-method statistics; dist etc. are [maps, R] and command, alive [T, maps, R], for the
+    evaluation maps only."""
     out = {}
-    mean_cmd, share = command_use(command, alive) if command is not None else (None, None)
+    mean_cmd, share = command_use(command, alive)
     for m in sorted(set(plan.method.tolist())):
         cols = plan.method == m
         per_map = dist[:, cols].mean(axis=1)  # mean over the routes of each map
@@ -271,10 +272,9 @@ def summarise(plan: Plan, dist, fell, fall_type, by_type, command=None, alive=No
             "mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
             "std_over_routes_m": float(routes.std()), "routes": int(routes.size),
             "falls": int(fell[:, cols].sum()), "per_map_m": per_map.tolist(), "per_type": types,
+            "mean_command_mps": float(mean_cmd[:, cols].mean()),
+            "command_share": {str(t): float(v) for t, v in zip(TIERS, share[:, cols].mean(axis=(0, 1)))},
         }
-        if mean_cmd is not None:
-            out[m]["mean_command_mps"] = float(mean_cmd[:, cols].mean())
-            out[m]["command_share"] = {str(t): float(v) for t, v in zip(TIERS, share[:, cols].mean(axis=(0, 1)))}
     return out
 
 
@@ -286,14 +286,13 @@ def _difficulty_text(difficulty) -> str:
 def write_table(results: dict, out: Path, meta: dict) -> str:
     lines = [f"Table 4: distance walked forward in 10 s, mean +- std over {meta['maps']} evaluation maps "
              f"(seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), {meta['routes_per_map']} routes per map, "
-             f"observation noise {meta.get('noise_level', 0.0):g} x training noise"
-             + _difficulty_text(meta.get("difficulty", (0.0, 1.0))) + ".", "",
+             f"observation noise {meta['noise_level']:g} x training noise" + _difficulty_text(meta["difficulty"]) + ".",
+             "",
              "| Method | Control method | Paper (m) | Ours (m) | Ours - paper (m) | Falls | Mean command (m/s) |",
              "|---|---|---|---|---|---|---|"]
     for m, r in results.items():
-        cmd = f"{r['mean_command_mps']:.2f}" if "mean_command_mps" in r else "-"
         lines.append(f"| {m} | {r['description']} | {r['paper_m']:.1f} | {r['mean_m']:.1f} +- {r['std_over_maps_m']:.1f} | "
-                     f"{r['mean_m'] - r['paper_m']:+.1f} | {r['falls']} / {r['routes']} | {cmd} |")
+                     f"{r['mean_m'] - r['paper_m']:+.1f} | {r['falls']} / {r['routes']} | {r['mean_command_mps']:.2f} |")
     best = max(results.values(), key=lambda r: r["mean_m"])
     lines += ["", f"Best: method {best['method']} ({best['mean_m']:.1f} m). Checkpoints: " +
               ", ".join(f"{k} {v[:12]}" for k, v in meta["checkpoints"].items())]

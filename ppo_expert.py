@@ -690,9 +690,11 @@ def _env_config_kwargs(saved: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 def draw_curve(ax, csv_path: Path, column: str = "charts/episodic_return", window: int = 50,
-               legend: bool = False) -> None:
-    """The paper's Figure 4 style on `ax`: the per-iteration value (light) and its moving average (dark)."""
-    rows = list(csv.DictReader(open(csv_path)))
+               legend: bool = False) -> int:
+    """The paper's Figure 4 style on `ax`: the per-iteration value (light) and its moving average
+    (dark). Returns the number of rows the CSV had."""
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
     x = np.array([float(r["iteration"]) for r in rows])
     y = np.array([float(r[column]) if r[column] not in ("", "nan") else np.nan for r in rows])
     ok = np.isfinite(y)
@@ -703,6 +705,7 @@ def draw_curve(ax, csv_path: Path, column: str = "charts/episodic_return", windo
         ma = np.convolve(y, np.ones(w) / w, mode="valid")
         ax.plot(x[w - 1:], ma, color="tab:blue", lw=2, label=f"{w}-iteration moving average" if legend else None)
     ax.grid(alpha=0.3)
+    return len(rows)
 
 
 def plot_curve(csv_path: Path, png_path: Path, title: str, column: str = "charts/episodic_return",
@@ -712,10 +715,10 @@ def plot_curve(csv_path: Path, png_path: Path, title: str, column: str = "charts
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if not next(csv.DictReader(open(csv_path)), None):
-        return
     fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
-    draw_curve(ax, csv_path, column, window, legend=True)
+    if not draw_curve(ax, csv_path, column, window, legend=True):
+        plt.close(fig)
+        return
     ax.set(xlabel=xlabel, ylabel=column.split("/")[-1].replace("_", " "), title=title)
     ax.legend()
     fig.tight_layout()

@@ -280,8 +280,7 @@ def _tile_plan(cfg: TerrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tiers = rng.integers(0, len(TIERS), size=(tx, ty))
         lo, hi = cfg.eval_difficulty
         # a stream of its own, so that the difficulty range leaves types and tiers unchanged
-        difficulty = np.random.default_rng([cfg.seed, 2]).uniform(lo, hi, size=(tx, ty)) if hi > lo \
-            else np.full((tx, ty), float(lo))
+        difficulty = np.random.default_rng([cfg.seed, 2]).uniform(lo, hi, size=(tx, ty))
         return kinds, tiers, difficulty
     # train: every tile uses the tier's row; difficulty grows along x, types repeat along y
     kinds = np.repeat(PAPER_TYPES, proportion_counts(ty))[None, :].repeat(tx, axis=0)
