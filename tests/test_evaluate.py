@@ -161,3 +161,34 @@ def test_a_selector_is_refused_on_its_own_training_maps(random_checkpoints):
         evaluate.load_selector(path, "four", "unused", seeds=(0, 1000))
     with pytest.raises(ppo_expert.CheckpointError, match="over 'four' experts, expected 'single'"):
         evaluate.load_selector(path, "single", "unused", seeds=(1000,))
+
+
+# -- scripts/rule_commands.py: terrain-type rules in place of the selector ------------------
+
+def _rule_commands():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import rule_commands
+    return rule_commands
+
+
+def test_rule_commands_refuses_bad_input():
+    rc = _rule_commands()
+    with pytest.raises(go1_env.EnvError, match="1-7 routes"):
+        rc.Args(routes=8)
+    with pytest.raises(go1_env.EnvError, match="seeds must be >= 1000"):
+        rc.Args(seeds=(3,))
+    with pytest.raises(go1_env.EnvError, match="--ahead"):
+        rc.Args(ahead=-1.0)
+
+
+def test_rule_commands_end_to_end(random_checkpoints):
+    rc = _rule_commands()
+    out = rc.run(rc.Args(seeds=(1000,), routes=1, expert_dir=str(random_checkpoints / "experts")))
+    assert list(out) == list(rc.RULES)
+    for r in out.values():
+        assert r["routes"] == 1 and 0 <= r["falls"] <= 1
+        assert -5.0 < r["mean_m"] < 35.0  # no faster than the fastest tier
+    # the rules' tiers pick the experts: 3.5 m/s everywhere and 2.5 m/s everywhere are driven by
+    # two different (random) experts from the first step, so they cannot walk the same distance
+    fast, slow = (out[name]["mean_m"] for name in (list(rc.RULES)[0], list(rc.RULES)[-1]))
+    assert fast != slow

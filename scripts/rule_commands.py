@@ -1,0 +1,140 @@
+"""Diagnostic: how far would the four experts walk if the speed command came from a rule that
+knows the terrain type, instead of from the DDQN selector?
+
+Each rule maps a terrain type to a tier. Every 0.4 s (the selector's decision interval) a robot
+looks up the tile type under it and `--ahead` metres in front of it and takes the slower of the two
+tiers; the matching expert drives it, as in method 6. The rules see the map's tile types, which the
+selector does not, so they bound what a selector that slows down on certain terrain types could
+gain with these experts. Same maps, routes, noise and distance measure as `evaluate.py`.
+
+    python scripts/rule_commands.py                 # the 10 evaluation maps, 7 routes each (CPU: ~3 min)
+    python scripts/rule_commands.py --seeds 1000 --routes 1
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ddqn_speed
+import evaluate
+import go1_env
+import terrain as terrain_lib
+from go1_env import EnvError
+from ppo_expert import CheckpointError
+from terrain import TerrainError
+
+TIERS = evaluate.TIERS
+TYPES = list(evaluate.TERRAIN_TYPES)
+FAST = {name: 3 for name in TYPES}  # tier index 3 = 3.5 m/s everywhere
+RULES = {
+    "3.5 m/s everywhere (method 4's commands)": FAST,
+    "2.5 m/s on stepping stones": {**FAST, "stepping": 2},
+    "1.5 m/s on stepping stones": {**FAST, "stepping": 1},
+    "2.5 m/s on stepping stones and pyramids": {**FAST, "stepping": 2, "concave": 2, "convex": 2},
+    "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in TYPES},
+}
+
+
+@dataclass(frozen=True)
+class Args:
+    seeds: tuple[int, ...] = terrain_lib.EVAL_SEEDS
+    """Evaluation map seeds (7x7 mixed layout)."""
+    routes: int = 7
+    """Routes per map (tiles of the grid's first column)."""
+    ahead: float = 0.5
+    """How far ahead of the robot (m) the rule also looks at the tile type."""
+    noise_level: float = 1.0
+    """Observation noise in units of the training noise, as in evaluate.py."""
+    expert_dir: str = "assets/experts"
+    """Folder with <speed>/checkpoint.msgpack for the four experts."""
+
+    def __post_init__(self):
+        if not 1 <= self.routes <= 7:
+            raise EnvError(f"--routes {self.routes}: the 7x7 grid has 1-7 routes per map")
+        if self.ahead < 0:
+            raise EnvError(f"--ahead {self.ahead} must be >= 0")
+        if set(self.seeds) & set(range(min(terrain_lib.EVAL_SEEDS))):
+            raise EnvError(f"evaluation seeds must be >= {min(terrain_lib.EVAL_SEEDS)} (lower seeds are training maps)")
+
+
+def run(args: Args) -> dict:
+    experts, actor_hidden, _ = ddqn_speed.load_experts(args.expert_dir, TIERS)
+    cfg = evaluate.eval_env_config(args.noise_level)
+    env, first = go1_env.make_env(cfg, seed=args.seeds[0])
+    params = ddqn_speed.stack_params([first] + [
+        env.make_params(terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s))) for s in args.seeds[1:]])
+    table = jnp.asarray([[rule[name] for name in TYPES] for rule in RULES.values()])  # [rules, types]
+    rule = np.repeat(np.arange(len(RULES)), args.routes)  # robot -> rule
+    route = jnp.asarray(np.tile(np.arange(args.routes), len(RULES)))
+    over = ddqn_speed.over_maps
+    type_under = over(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
+    step = over(env.step, (None, 0, 0))
+    set_command = over(env.set_command, (0, 0), (0, 0))
+    speeds = jnp.asarray(TIERS)
+
+    @jax.jit
+    def rollout(params, experts):
+        # robot (map, route) draws the same noise key as in evaluate.py
+        base = jax.random.PRNGKey(0)
+        keys = jax.vmap(lambda m: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, m), r))(route))(
+            jnp.arange(params.heights.shape[0]))
+        state = jax.vmap(lambda p, k: jax.vmap(lambda r, kk: env.reset_to(p, kk, jnp.array([0, r]), 0.0, 0.0))(
+            route, k))(params, keys)
+
+        def decision(carry, _):
+            state, alive, fell = carry
+            xy = state.data.qpos[..., :2]
+            here, ahead = type_under(params, xy), type_under(params, xy + jnp.array([args.ahead, 0.0]))
+            choice = jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
+            state = set_command(state, speeds[choice])
+
+            def substep(carry, _):
+                state, alive, fell = carry
+                act = jax.vmap(lambda w, o: ddqn_speed.stacked_action(actor_hidden, experts, w, o))(choice, state.obs)
+                new = step(params, state, act)
+                fell = fell | (alive & new.terminated)
+                alive = alive & ~(new.terminated | new.truncated)
+                return (new, alive, fell), (new.data.qpos[..., 0], alive)
+
+            return jax.lax.scan(substep, (state, alive, fell), None, length=ddqn_speed.DECISION_STEPS)
+
+        shape = state.obs.shape[:2]
+        start_x = state.data.qpos[..., 0]
+        (_, _, fell), (x, alive) = jax.lax.scan(decision, (state, jnp.ones(shape, bool), jnp.zeros(shape, bool)),
+                                                None, length=evaluate.DECISIONS)
+        return start_x, x.reshape((-1,) + shape), alive.reshape((-1,) + shape), fell
+
+    t = time.time()
+    print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes, {jax.devices()[0].platform} "
+          "(one compiled rollout, no progress until it returns)", flush=True)
+    start_x, x, alive, fell = jax.device_get(rollout(params, experts))
+    dist = evaluate.route_distance(start_x, x, alive)  # [maps, robots]
+    out = {}
+    for i, name in enumerate(RULES):
+        per_map = dist[:, rule == i].mean(axis=1)
+        out[name] = {"mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
+                     "falls": int(fell[:, rule == i].sum()), "routes": int((rule == i).sum() * len(args.seeds))}
+    print(f"done in {time.time() - t:.0f} s\n")
+    print(f"| rule (looks {args.ahead} m ahead) | distance (m) | falls |\n|---|---|---|")
+    for name, r in out.items():
+        print(f"| {name} | {r['mean_m']:.1f} +- {r['std_over_maps_m']:.1f} | {r['falls']} / {r['routes']} |")
+    return out
+
+
+if __name__ == "__main__":
+    import tyro
+
+    try:
+        run(tyro.cli(Args))
+    except (EnvError, TerrainError, CheckpointError) as e:
+        sys.exit(f"error: {e}")
