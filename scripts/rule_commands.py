@@ -47,6 +47,8 @@ RULES = {
 
 @dataclass(frozen=True)
 class Args:
+    """Drive the four experts with terrain-type speed rules on evaluate.py's maps and routes."""
+
     seeds: tuple[int, ...] = terrain_lib.EVAL_SEEDS
     """Evaluation map seeds (7x7 mixed layout)."""
     routes: int = 7
