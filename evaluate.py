@@ -31,7 +31,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -156,8 +156,11 @@ def make_plan(methods, episodes) -> Plan:
 
 
 def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, chunk_decisions: int,
-                 noise_seed: int = 0):
-    """Compiled (init, chunk): init places the robots; chunk runs `chunk_decisions` decisions."""
+                 noise_seed: int = 0, command_rule: Optional[Callable] = None):
+    """Compiled (init, chunk): init places the robots; chunk runs `chunk_decisions` decisions.
+
+    command_rule(params, state) -> [maps, R] tier index, optional: where it is >= 0 it replaces the
+    robot's command at each decision (`scripts/rule_commands.py` drives robots by terrain type)."""
     over = ddqn_speed.over_maps
     speeds = jnp.asarray(TIERS)
     fixed, sel, exp = (jnp.asarray(x) for x in (plan.fixed, plan.selector, plan.expert))
@@ -195,6 +198,9 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
         def decision(carry, _):
             state, alive, fell, fall_type, by_type = carry
             choice = jax.vmap(lambda o: choose(sels, o))(state.obs)  # [M, R]
+            if command_rule is not None:
+                ruled = command_rule(params, state)
+                choice = jnp.where(ruled >= 0, ruled, choice)
             state = set_command(state, speeds[choice])
             which = jnp.where(exp >= 0, exp, choice)
 

@@ -5,7 +5,8 @@ Each rule maps a terrain type to a tier. Every 0.4 s (the selector's decision in
 looks up the tile type under it and `--ahead` metres in front of it and takes the slower of the two
 tiers; the matching expert drives it, as in method 6. The rules see the map's tile types, which the
 selector does not, so they bound what a selector that slows down on certain terrain types could
-gain with these experts. Same maps, routes, noise and distance measure as `evaluate.py`.
+gain with these experts. Same maps, routes, noise, rollout and distance measure as `evaluate.py`
+(`evaluate.make_rollout` with its `command_rule` hook).
 
     python scripts/rule_commands.py                 # the 10 evaluation maps, 7 routes each (CPU: ~3 min)
     python scripts/rule_commands.py --seeds 1000 --routes 1
@@ -75,52 +76,35 @@ def run(args: Args) -> dict:
     env, first = go1_env.make_env(cfg, seed=args.seeds[0])
     params = ddqn_speed.stack_params([first] + [
         env.make_params(terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s))) for s in args.seeds[1:]])
-    table = jnp.asarray([[rule[name] for name in TYPES] for rule in RULES.values()])  # [rules, types]
-    rule = np.repeat(np.arange(len(RULES)), args.routes)  # robot -> rule
-    route = jnp.asarray(np.tile(np.arange(args.routes), len(RULES)))
-    over = ddqn_speed.over_maps
-    type_under = over(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
-    step = over(env.step, (None, 0, 0))
-    set_command = over(env.set_command, (0, 0), (0, 0))
-    speeds = jnp.asarray(TIERS)
+    # one robot per (rule, route); no fixed command, selector or fixed expert: the rule's tier
+    # sets the command and so the expert, as in method 6
+    rule = np.repeat(np.arange(len(RULES)), args.routes)
+    none = np.full(rule.size, -1)
+    plan = evaluate.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)), fixed=none,
+                         selector=np.zeros_like(rule), expert=none)
+    table = jnp.asarray([[r[name] for name in TYPES] for r in RULES.values()])  # [rules, types]
+    type_under = ddqn_speed.over_maps(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
 
-    @jax.jit
-    def rollout(params, experts):
-        # robot (map, route) draws the same noise key as in evaluate.py
-        base = jax.random.PRNGKey(0)
-        keys = jax.vmap(lambda m: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, m), r))(route))(
-            jnp.arange(params.heights.shape[0]))
-        state = jax.vmap(lambda p, k: jax.vmap(lambda r, kk: env.reset_to(p, kk, jnp.array([0, r]), 0.0, 0.0))(
-            route, k))(params, keys)
+    def command_rule(params, state):
+        xy = state.data.qpos[..., :2]
+        here, ahead = type_under(params, xy), type_under(params, xy + jnp.array([args.ahead, 0.0]))
+        return jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
 
-        def decision(carry, _):
-            state, alive, fell = carry
-            xy = state.data.qpos[..., :2]
-            here, ahead = type_under(params, xy), type_under(params, xy + jnp.array([args.ahead, 0.0]))
-            choice = jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
-            state = set_command(state, speeds[choice])
-
-            def substep(carry, _):
-                state, alive, fell = carry
-                act = jax.vmap(lambda w, o: ddqn_speed.stacked_action(actor_hidden, experts, w, o))(choice, state.obs)
-                new = step(params, state, act)
-                fell = fell | (alive & new.terminated)
-                alive = alive & ~(new.terminated | new.truncated)
-                return (new, alive, fell), (new.data.qpos[..., 0], alive)
-
-            return jax.lax.scan(substep, (state, alive, fell), None, length=ddqn_speed.DECISION_STEPS)
-
-        shape = state.obs.shape[:2]
-        start_x = state.data.qpos[..., 0]
-        (_, _, fell), (x, alive) = jax.lax.scan(decision, (state, jnp.ones(shape, bool), jnp.zeros(shape, bool)),
-                                                None, length=evaluate.DECISIONS)
-        return start_x, x.reshape((-1,) + shape), alive.reshape((-1,) + shape), fell
-
+    chunks = 5
+    start, chunk = evaluate.make_rollout(env, plan, actor_hidden, {}, evaluate.DECISIONS // chunks,
+                                         command_rule=command_rule)
+    print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes, {jax.devices()[0].platform}", flush=True)
     t = time.time()
-    print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes, {jax.devices()[0].platform} "
-          "(one compiled rollout, no progress until it returns)", flush=True)
-    start_x, x, alive, fell = jax.device_get(rollout(params, experts))
-    dist = evaluate.route_distance(start_x, x, alive)  # [maps, robots]
+    carry = start(params)
+    start_x = np.asarray(carry[0].data.qpos[..., 0])
+    traces = []
+    for c in range(chunks):
+        carry, trace = chunk(params, experts, {}, carry)
+        traces.append(jax.device_get({k: trace[k] for k in ("qpos", "alive")}))
+        print(f"  simulated {(c + 1) * evaluate.DECISIONS // chunks * 0.4:4.1f} s of 10 s", flush=True)
+    fell = np.asarray(carry[2])
+    x = np.concatenate([tr["qpos"][..., 0] for tr in traces])
+    dist = evaluate.route_distance(start_x, x, np.concatenate([tr["alive"] for tr in traces]))  # [maps, robots]
     out = {}
     for i, name in enumerate(RULES):
         per_map = dist[:, rule == i].mean(axis=1)
