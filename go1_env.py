@@ -488,6 +488,14 @@ class Go1Env:
         key, k_start = jax.random.split(key)
         return self.reset_to(params, key, *self.sample_start(params, k_start))
 
+    def reset_at_level(self, params: EnvParams, key: jax.Array, level: jax.Array) -> State:
+        """Train layout: a fresh episode like `reset`, on a terrain level of our choice (a [] int).
+        A resume without the robots' states uses it to put each robot back at its saved level."""
+        key, k_start = jax.random.split(key)
+        tile, yaw, vx = self.sample_start(params, k_start)
+        level = jnp.clip(level, 0, self.tiles_shape[0] - 1)
+        return self.reset_to(params, key, tile.at[0].set(level), yaw, vx)
+
     def reset_to(self, params: EnvParams, key, tile, yaw, vx) -> State:
         """A fresh episode at a given tile (int [2]), heading (rad) and forward command (m/s)."""
         key, k_xy, k_obs = jax.random.split(key, 3)

@@ -337,6 +337,8 @@ def save_checkpoint(path, args: Args, ts: TrainState, env_steps: int, wall_time:
         "lr": float(ts.lr),
         "command_range": np.asarray(ts.command_range),
         "key": np.asarray(ts.key),  # a raw uint32 PRNGKey
+        # each robot's terrain level (4 KiB): a resume without envstate.msgpack keeps the curriculum
+        "terrain_levels": np.asarray(env_state["tile"][:, 0], np.int8),
     }
     write_blob(path, payload)
     write_blob(Path(path).with_name("envstate.msgpack"), {
@@ -593,8 +595,13 @@ def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
     return jax.jit(init), train_chunk, optimizer, replicated, env_sharding
 
 
-def restore_train_state(path, args: Args, init_ts: TrainState, env_params, env_sharding) -> tuple[TrainState, dict]:
-    """Load a checkpoint into a TrainState shaped like init_ts; refuses another tier or network."""
+def restore_train_state(path, args: Args, init_ts: TrainState, env, env_params,
+                        env_sharding) -> tuple[TrainState, dict]:
+    """Load a checkpoint into a TrainState shaped like init_ts; refuses another tier or network.
+
+    With the matching envstate.msgpack the run continues exactly. Without it the robots start
+    fresh episodes, each at a terrain level drawn from the checkpoint's saved levels (the same
+    levels when the robot count is unchanged), so the terrain curriculum is not lost."""
     payload = read_blob(path)
     check_payload(payload, path)
     saved_net, net = json.loads(payload["net"]), net_description(args)
@@ -619,7 +626,18 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env_params, env_s
             env_state = go1_env.expand_state(env_params, blob["state"])
             ts = ts.replace(env_state=put_global(env_state, env_sharding))
             exact = True
-    if not exact:
+    if not exact and "terrain_levels" in payload and env.cfg.terrain.layout == "train":
+        saved_levels = np.asarray(payload["terrain_levels"], np.int32)
+        if saved_levels.shape[0] == args.num_envs:
+            levels = saved_levels
+        else:
+            levels = np.random.default_rng(int(payload["iteration"])).choice(saved_levels, args.num_envs)
+        keys = np.asarray(jax.random.split(jax.random.fold_in(key, 1), args.num_envs))  # host arrays: the
+        reset = jax.jit(jax.vmap(env.reset_at_level, (None, 0, 0)), out_shardings=env_sharding)  # same in
+        ts = ts.replace(env_state=reset(env_params, keys, levels))  # every process
+        print(f"note: no matching {env_file.name} next to {path}; the robots start fresh episodes "
+              f"at their saved terrain levels (mean {levels.mean():.2f})")
+    elif not exact:
         print(f"note: no matching {env_file.name} next to {path}; the robots start fresh episodes")
     # place every leaf as init placed it, so that the jitted chunk sees the same input types
     ts = jax.tree.map(lambda x, ref: put_global(x, ref.sharding), ts, init_ts)
@@ -774,7 +792,7 @@ def train(args: Args) -> Path:
     ts = init(put_global(jax.random.PRNGKey(args.seed), replicated), env_params)
     env_steps, wall_before = 0, 0.0
     if args.resume:
-        ts, payload = restore_train_state(args.resume, args, ts, env_params, env_sharding)
+        ts, payload = restore_train_state(args.resume, args, ts, env, env_params, env_sharding)
         env_steps, wall_before = payload["env_steps"], payload["wall_time"]
         log(f"resumed {args.resume} at iteration {int(ts.iteration)} ({env_steps:,} env steps)")
     start_iter = int(ts.iteration)

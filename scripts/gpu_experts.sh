@@ -5,17 +5,19 @@
 #   usage: scripts/gpu_experts.sh SECONDS [NUM_ENVS]
 # Each run lives in runs/ppo_<speed> (started from assets/experts/<speed> if absent); with $OUT set,
 # each tier's checkpoint, log, curve and console log are packed into $OUT/expert_<speed>.tar.
+# EXPERT_ARGS (optional) is appended to the four command lines, e.g. EXPERT_ARGS="--env.max-init-level 4"
+# for a resume from checkpoints written before they saved the robots' terrain levels.
 set -uo pipefail
-secs=${1:?usage: scripts/gpu_experts.sh SECONDS [NUM_ENVS]}; envs=${2:-4096}
+secs=${1:?usage: scripts/gpu_experts.sh SECONDS [NUM_ENVS]}; envs=${2:-4096}; extra=${EXPERT_ARGS:-}
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
        XLA_PYTHON_CLIENT_MEM_FRACTION=0.22 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 tiers="0.5 1.5 2.5 3.5"
 for s in $tiers; do
   d=runs/ppo_$s
   if [ ! -f $d/checkpoint.msgpack ]; then mkdir -p $d && cp assets/experts/$s/{checkpoint.msgpack,log.csv,train.log} $d/; fi
-  echo "=== $(date -u +%FT%TZ) resume for ${secs} s on $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1), $envs robots: python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 --resume $d/checkpoint.msgpack --out-dir $d" >> $d/train.log
+  echo "=== $(date -u +%FT%TZ) resume for ${secs} s on $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1), $envs robots: python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 --resume $d/checkpoint.msgpack --out-dir $d $extra" >> $d/train.log
   timeout -s TERM -k 90 $secs python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 \
-      --resume $d/checkpoint.msgpack --out-dir $d >> $d/train.log 2>&1 &
+      --resume $d/checkpoint.msgpack --out-dir $d $extra >> $d/train.log 2>&1 &
 done
 wait
 printf '\n%-5s %6s %13s %9s %6s %11s %7s\n' tier iter env_steps SPS falls vx/cmd cmd_max

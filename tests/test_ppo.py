@@ -216,6 +216,32 @@ def test_resume_continues_exactly(ppo_runs):
                 assert float(rr[k]) == pytest.approx(float(r4[k]), rel=1e-6, abs=1e-9, nan_ok=True), k
 
 
+def test_resume_without_envstate_keeps_the_terrain_levels(ppo_runs, run_train, tmp_path):
+    # the checkpoint carries each robot's terrain level, the same as in envstate.msgpack
+    saved = ppo_expert.read_blob(ppo_runs.two / "checkpoint.msgpack")
+    env_tiles = ppo_expert.read_blob(ppo_runs.two / "envstate.msgpack")["state"]["tile"]
+    np.testing.assert_array_equal(saved["terrain_levels"], env_tiles[:, 0])
+    # a resume without envstate.msgpack (a fresh GPU machine) puts each robot back at its level
+    d = tmp_path / "no_envstate"
+    shutil.copytree(ppo_runs.two, d)
+    (d / "envstate.msgpack").unlink()
+    ppo_expert.write_blob(d / "checkpoint.msgpack", {**saved, "terrain_levels": np.array([4, 3, 2, 1], np.int8)})
+    record = []
+    out = run_train(ppo_expert, Args(**TINY, total_timesteps=3 * STEPS, out_dir=str(d),
+                                     resume=str(d / "checkpoint.msgpack")), record)
+    assert "start fresh episodes at their saved terrain levels (mean 2.50)" in out
+    np.testing.assert_array_equal(np.asarray(record[-1].env_state.tile)[:, 0], [4, 3, 2, 1])
+    # a checkpoint from before the levels were saved: fresh episodes at the initial levels (0..2)
+    old = {k: v for k, v in saved.items() if k != "terrain_levels"}
+    ppo_expert.write_blob(d / "checkpoint.msgpack", {**old, "iteration": 2})
+    (d / "envstate.msgpack").unlink()
+    record = []
+    out = run_train(ppo_expert, Args(**TINY, total_timesteps=3 * STEPS, out_dir=str(d),
+                                     resume=str(d / "checkpoint.msgpack")), record)
+    assert "the robots start fresh episodes\n" in out
+    assert np.asarray(record[-1].env_state.tile)[:, 0].max() <= 2
+
+
 def test_save_load_gives_the_identical_action(ppo_runs):
     ts = ppo_runs.four_ts  # the TrainState the last checkpoint was written from
     policy = ppo_expert.load_policy(ppo_runs.four / "checkpoint.msgpack", expect_tier=0.5)
@@ -325,7 +351,7 @@ def test_resume_refuses_another_tier_or_network(ppo_runs, change, differs):
     args = Args(**{**TINY, **change}, resume=str(ckpt))
     # the file is checked before anything of the run's own state is used
     with pytest.raises(CheckpointError) as e:
-        ppo_expert.restore_train_state(ckpt, args, None, None, None)
+        ppo_expert.restore_train_state(ckpt, args, None, None, None, None)
     msg = str(e.value)
     assert "\n" not in msg and msg.startswith(f"cannot resume {ckpt}") and differs in msg
     others = [d for c, d in [("speed", "tier:"), ("actor_hidden", "actor_hidden:"), ("critic_hidden", "critic_hidden:")]
@@ -351,7 +377,7 @@ def test_truncated_or_corrupt_checkpoint_is_refused(ppo_runs, tmp_path):
         msg = str(e.value)
         assert "\n" not in msg and str(paths[name]) in msg and expected in msg, msg
         with pytest.raises(CheckpointError, match=expected):  # resuming refuses it the same way
-            ppo_expert.restore_train_state(paths[name], Args(**TINY), None, None, None)
+            ppo_expert.restore_train_state(paths[name], Args(**TINY), None, None, None, None)
     with pytest.raises(CheckpointError, match="no checkpoint at"):
         ppo_expert.load_policy(tmp_path / "absent.msgpack")
 
