@@ -557,12 +557,14 @@ def speed_report(args: Args, out: Path) -> None:
         print(f"  expert {s}: flat {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} m/s at {s} m/s, "
               f"falls on its terrain {rough['fall_rate']:.1%}", flush=True)
     lines = [f"Speed tracking of the experts: {args.track_episodes} episodes of 10 s each, deterministic policy.", "",
-             "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: falls |",
-             "|---|---|---|---|---|"]
+             "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: falls | "
+             "falls / episodes on level " + " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"]))) + " |",
+             "|---|---|---|---|---|---|"]
     for s, flat, rough in rows:
         ok = abs(flat["mean_speed"] - s) <= 0.1 * s if s < 3.5 else flat["mean_speed"] >= 3.0
+        by_level = " / ".join(f"{f}/{n}" for f, n in zip(rough["falls_by_level"], rough["episodes_by_level"]))
         lines.append(f"| {s} | {s} | {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} | {'yes' if ok else 'no'} | "
-                     f"{rough['fall_rate']:.1%} |")
+                     f"{rough['fall_rate']:.1%} | {by_level} |")
     (out / "speed_tracking.md").write_text("\n".join(lines) + "\n")
     (out / "speed_tracking.json").write_text(json.dumps([{"tier": s, "flat": f, "train": r} for s, f, r in rows], indent=1))
     print("\n".join(lines))

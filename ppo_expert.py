@@ -654,7 +654,8 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
 
     layout 'flat': speed tracking at `command` (default the tier speed); 'train': the tier's own
     training terrain at a random level and the tier's random commands. Returns mean forward speed
-    (body frame, over steps before any fall), its spread over robots, and the fall fraction."""
+    (body frame, over steps before any fall), its spread over robots, the fall fraction, and (train
+    layout) the episodes and falls on each terrain level."""
     policy = load_policy(path)
     cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
                        "noise_level": 0.0, "auto_reset": False, "random_heading": layout != "flat",
@@ -682,13 +683,18 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
 
         init = (state, jnp.ones(episodes, bool), jnp.zeros(episodes), jnp.zeros(episodes))
         (state, alive, speed_sum, steps), _ = jax.lax.scan(body, init, None, length=cfg.max_steps)
-        return alive, speed_sum / jnp.maximum(steps, 1), state.command[:, 0]
+        return alive, speed_sum / jnp.maximum(steps, 1), state.command[:, 0], state.tile[:, 0]
 
-    alive, speed, commands = jax.device_get(run(jax.random.PRNGKey(seed)))
-    return {"tier": policy.tier, "layout": layout, "episodes": episodes,
-            "command": float(vx) if layout == "flat" else float(np.mean(commands)),
-            "mean_speed": float(speed.mean()), "std_speed": float(speed.std()),
-            "fall_rate": float(1.0 - alive.mean())}
+    alive, speed, commands, level = jax.device_get(run(jax.random.PRNGKey(seed)))
+    out = {"tier": policy.tier, "layout": layout, "episodes": episodes,
+           "command": float(vx) if layout == "flat" else float(np.mean(commands)),
+           "mean_speed": float(speed.mean()), "std_speed": float(speed.std()),
+           "fall_rate": float(1.0 - alive.mean())}
+    if layout == "train":  # no curriculum and no auto-reset here: each robot stays on its level
+        levels = range(cfg.terrain.train_levels)
+        out["episodes_by_level"] = [int((level == i).sum()) for i in levels]
+        out["falls_by_level"] = [int(((level == i) & ~alive).sum()) for i in levels]
+    return out
 
 
 def _env_config_kwargs(saved: dict) -> dict:
@@ -874,6 +880,8 @@ def main(args: Args) -> None:
               f"{flat['mean_speed']:.3f} +- {flat['std_speed']:.3f} m/s, falls {flat['fall_rate']:.3f}")
         print(f"  own training terrain (all levels): falls {rough['fall_rate']:.3f}, "
               f"mean speed {rough['mean_speed']:.3f} m/s at mean command {rough['command']:.2f}")
+        print("  falls by terrain level: " + ", ".join(
+            f"{i}: {f}/{n}" for i, (f, n) in enumerate(zip(rough["falls_by_level"], rough["episodes_by_level"]))))
         return
     init_distributed(args)
     train(args)

@@ -192,3 +192,21 @@ def test_rule_commands_end_to_end(random_checkpoints):
     # two different (random) experts from the first step, so they cannot walk the same distance
     fast, slow = (out[name]["mean_m"] for name in (list(rc.RULES)[0], list(rc.RULES)[-1]))
     assert fast != slow
+
+
+def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_path):
+    """The own-terrain part of the speed-tracking report (`--track-speed`, `ppo_expert.py --eval`)."""
+    # an untrained expert that bends every joint far from its default angle, so that it falls
+    payload = ppo_expert.read_blob(random_checkpoints / "experts" / "3.5" / "checkpoint.msgpack")
+    last = sorted(payload["params"]["actor"])[-1]
+    payload["params"]["actor"][last]["bias"] = np.full(12, 8.0, np.float32)
+    path = tmp_path / "3.5" / "checkpoint.msgpack"
+    ppo_expert.write_blob(path, payload)
+    r = ppo_expert.evaluate_expert(path, episodes=12, layout="train")
+    assert r["tier"] == 3.5 and r["layout"] == "train" and r["episodes"] == 12
+    assert len(r["episodes_by_level"]) == len(r["falls_by_level"]) == 5
+    assert sum(r["episodes_by_level"]) == 12
+    assert sum(n > 0 for n in r["episodes_by_level"]) >= 2  # levels drawn over all five, not one
+    assert all(0 <= f <= n for f, n in zip(r["falls_by_level"], r["episodes_by_level"]))
+    assert sum(r["falls_by_level"]) == round(r["fall_rate"] * 12)
+    assert r["fall_rate"] > 0  # this expert falls: the counts are not trivially zero
