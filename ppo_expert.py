@@ -648,17 +648,32 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env, env_params,
 # Evaluation of an expert
 # ----------------------------------------------------------------------------------------------
 
+def own_terrain_start(env: go1_env.Go1Env, params, key) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A start (tile, heading, command) for the own-terrain report: a random level, column and
+    command as in training, but facing along the level's row of tiles towards its far end
+    (backwards for a negative command), so that 10 s of walking stay on that level and on the map.
+    With training's random headings a fast robot leaves the map within 10 s on a quarter of them."""
+    tile, _, vx = env.sample_start(params, key)
+    row = params.tile_centers[tile[0]]  # [columns, 2]: the tiles of this level
+    axis = (row[-1] - row[0]) / jnp.linalg.norm(row[-1] - row[0])
+    near_start = jnp.dot(row[tile[1]] - row.mean(axis=0), axis) < 0
+    walk = jnp.where(near_start, 1.0, -1.0) * jnp.where(vx < 0, -1.0, 1.0) * axis
+    return tile, jnp.arctan2(walk[1], walk[0]), vx
+
+
 def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "flat",
                     command: Optional[float] = None) -> dict:
-    """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise, facing +x).
+    """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise).
 
-    layout 'flat': speed tracking at `command` (default the tier speed); 'train': the tier's own
-    training terrain at a random level and the tier's random commands. Returns mean forward speed
-    (body frame, over steps before any fall), its spread over robots, the fall fraction, and (train
-    layout) the episodes and falls on each terrain level."""
+    layout 'flat': speed tracking at `command` (default the tier speed), facing +x; 'train': the
+    tier's own training terrain at a random level and the tier's random commands, each robot
+    walking along its level (`own_terrain_start`). Returns mean forward speed (body frame, over the
+    steps before the episode ended), its spread over robots, the fall fraction, the fraction that
+    left the map (an end but not a fall, as in training; `own_terrain_start` makes it rare), and
+    (train layout) the episodes and falls on each terrain level."""
     policy = load_policy(path)
     cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
-                       "noise_level": 0.0, "auto_reset": False, "random_heading": layout != "flat",
+                       "noise_level": 0.0, "auto_reset": False, "random_heading": False,
                        "terrain": TerrainConfig(layout=layout, tier=policy.tier, seed=seed),
                        "curriculum": False, "command_curriculum": False})
     if layout == "train":
@@ -669,27 +684,40 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     @jax.jit
     def run(key):
         keys = jax.random.split(key, episodes)
-        state = jax.vmap(env.reset, (None, 0))(env_params, keys)
+        if layout == "train":
+            def start(k):
+                k_start, k_reset = jax.random.split(k)
+                return env.reset_to(env_params, k_reset, *own_terrain_start(env, env_params, k_start))
+            state = jax.vmap(start)(keys)
+        else:
+            state = jax.vmap(env.reset, (None, 0))(env_params, keys)
         if layout == "flat":
             state = jax.vmap(env.set_command, (0, None))(state, vx)
 
         def body(carry, _):
-            state, alive, speed_sum, steps = carry
+            state, walking, fell, speed_sum, steps = carry
             action = policy_action(policy.actor_hidden, policy.params, policy.normalizer, state.obs)
             state = jax.vmap(env.step, (None, 0, 0))(env_params, state, action)
-            alive = alive & ~state.terminated
-            speed_sum = speed_sum + jnp.where(alive, state.metrics["speed/forward"], 0.0)
-            return (state, alive, speed_sum, steps + alive), None
+            # an episode ends at a fall or, as in training, where the robot leaves the map (past
+            # that it would walk off the heightfield's edge and drop: not a fall of the policy)
+            fell = fell | (walking & state.terminated)
+            # the steps walked, the one that ended the episode included
+            speed_sum = speed_sum + jnp.where(walking, state.metrics["speed/forward"], 0.0)
+            steps = steps + walking
+            walking = walking & ~(state.terminated | state.truncated)
+            return (state, walking, fell, speed_sum, steps), None
 
-        init = (state, jnp.ones(episodes, bool), jnp.zeros(episodes), jnp.zeros(episodes))
-        (state, alive, speed_sum, steps), _ = jax.lax.scan(body, init, None, length=cfg.max_steps)
-        return alive, speed_sum / jnp.maximum(steps, 1), state.command[:, 0], state.tile[:, 0]
+        zeros = jnp.zeros(episodes)
+        init = (state, jnp.ones(episodes, bool), jnp.zeros(episodes, bool), zeros, zeros)
+        (state, _, fell, speed_sum, steps), _ = jax.lax.scan(body, init, None, length=cfg.max_steps)
+        left_map = ~fell & (steps < cfg.max_steps)
+        return ~fell, left_map, speed_sum / jnp.maximum(steps, 1), state.command[:, 0], state.tile[:, 0]
 
-    alive, speed, commands, level = jax.device_get(run(jax.random.PRNGKey(seed)))
+    alive, left_map, speed, commands, level = jax.device_get(run(jax.random.PRNGKey(seed)))
     out = {"tier": policy.tier, "layout": layout, "episodes": episodes,
            "command": float(vx) if layout == "flat" else float(np.mean(commands)),
            "mean_speed": float(speed.mean()), "std_speed": float(speed.std()),
-           "fall_rate": float(1.0 - alive.mean())}
+           "fall_rate": float(1.0 - alive.mean()), "left_map_rate": float(left_map.mean())}
     if layout == "train":  # no curriculum and no auto-reset here: each robot stays on its level
         levels = range(cfg.terrain.train_levels)
         out["episodes_by_level"] = [int((level == i).sum()) for i in levels]

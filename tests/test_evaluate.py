@@ -210,3 +210,24 @@ def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_pa
     assert all(0 <= f <= n for f, n in zip(r["falls_by_level"], r["episodes_by_level"]))
     assert sum(r["falls_by_level"]) == round(r["fall_rate"] * 12)
     assert r["fall_rate"] > 0  # this expert falls: the counts are not trivially zero
+
+
+def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
+    """The own-terrain report's starts: each robot walks along its level towards the far end, so
+    that 10 s at its command (at most 3.5 m/s) stay on the map, whatever the tile and the sign."""
+    cfg = go1_env.EnvConfig(tier=3.5, terrain=go1_env.TerrainConfig(layout="train", tier=3.5),
+                            max_init_level=4, command_range=(-1.0, 3.5), command_curriculum=False)
+    env, params = go1_env.make_env(cfg)
+    tile, yaw, vx = jax.vmap(ppo_expert.own_terrain_start, (None, None, 0))(
+        env, params, jax.random.split(jax.random.PRNGKey(0), 512))
+    tile, yaw, vx = np.asarray(tile), np.asarray(yaw), np.asarray(vx)
+    assert len(np.unique(tile[:, 0])) == 5 and len(np.unique(tile[:, 1])) == env.tiles_shape[1]
+    assert (vx < -0.3).any() and (vx > 3.0).any()  # both directions of walking are tried
+    start = np.asarray(params.tile_centers)[tile[:, 0], tile[:, 1]]
+    end = start + 10.0 * vx[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    xmin, xmax, ymin, ymax = np.asarray(params.bounds)
+    assert ((end[:, 0] > xmin + 2) & (end[:, 0] < xmax - 2) & (end[:, 1] > ymin + 2) & (end[:, 1] < ymax - 2)).all()
+    # along the level's row: the robot stays on its level (its coordinate across the row is kept)
+    row_axis = np.asarray(params.tile_centers)[0, -1] - np.asarray(params.tile_centers)[0, 0]
+    across = np.array([-row_axis[1], row_axis[0]]) / np.linalg.norm(row_axis)
+    np.testing.assert_allclose((end - start) @ across, 0.0, atol=1e-3)
