@@ -302,6 +302,10 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
     best = max(results.values(), key=lambda r: r["mean_m"])
     lines += ["", f"Best: method {best['method']} ({best['mean_m']:.1f} m). Checkpoints: " +
               ", ".join(f"{k} {v[:12]}" for k, v in meta["checkpoints"].items())]
+    other = [k for k, same in meta.get("selector_trained_over_these_experts", {}).items() if not same]
+    if other:
+        lines += ["", "Note: the " + " and ".join(f"'{k}'" for k in other) + " selector(s) were trained over "
+                  "other expert checkpoints than these (their sha256 differ)."]
     text = "\n".join(lines) + "\n"
     (out / "table4.md").write_text(text)
     (out / "table4.json").write_text(json.dumps({"meta": meta, "methods": results}, indent=1))
@@ -481,22 +485,34 @@ def load_selector(path, experts_kind: str, command: str, seeds) -> ddqn_speed.Se
     return sel
 
 
+def selector_trained_over(sel: ddqn_speed.Selector, files: list[dict]) -> bool:
+    """Whether the expert checkpoints in use are the very ones the selector was trained over."""
+    sha = {float(f["speed"]): f["sha256"] for f in files}
+    return all(sha.get(float(f["speed"])) == f["sha256"] for f in sel.expert_files)
+
+
 def evaluate(args: Args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     experts, actor_hidden, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
     checkpoints = {f"expert {f['speed']}": f["sha256"] for f in files}
-    sels, q_hidden = {}, {}
+    sels, q_hidden, same_experts = {}, {}, {}
     if 5 in args.methods:
         s = load_selector(args.selector_single, "single", "python ddqn_speed.py --experts single --expert-speed 2.5 "
                                                           f"--out-dir {Path(args.selector_single).parent}", args.seeds)
         sels["single"], q_hidden["single"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector single"] = ddqn_speed.file_sha256(args.selector_single)
+        same_experts["single"] = selector_trained_over(s, files)
     if 6 in args.methods:
         s = load_selector(args.selector_four, "four", f"python ddqn_speed.py --out-dir {Path(args.selector_four).parent}", args.seeds)
         sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector four"] = ddqn_speed.file_sha256(args.selector_four)
+        same_experts["four"] = selector_trained_over(s, files)
+    for kind, same in same_experts.items():
+        if not same:
+            print(f"note: the '{kind}' selector was trained over other expert checkpoints than those in "
+                  f"{args.expert_dir} (sha256 differ); it drives these experts as they are")
 
     cfg = eval_env_config(args.noise_level, args.difficulty)
     env, first = go1_env.make_env(cfg, seed=args.seeds[0])
@@ -532,7 +548,8 @@ def evaluate(args: Args) -> dict:
                         trace["command"][:, :ne], trace["alive"][:, :ne])
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),
             "noise_level": args.noise_level, "difficulty": list(args.difficulty),
-            "device": jax.devices()[0].device_kind, "checkpoints": checkpoints, "wall_time_s": round(time.time() - t0, 1)}
+            "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,
+            "selector_trained_over_these_experts": same_experts, "wall_time_s": round(time.time() - t0, 1)}
     text = write_table(results, out, meta)
     plot_table(results, out / "table4.png")
     print()

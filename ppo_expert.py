@@ -661,16 +661,26 @@ def own_terrain_start(env: go1_env.Go1Env, params, key) -> tuple[jax.Array, jax.
     return tile, jnp.arctan2(walk[1], walk[0]), vx
 
 
+def first_column_start(env: go1_env.Go1Env, params, key) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A start on a random tile of the grid's first column, facing +x, as Table 4's routes start:
+    35 m (10 s at 3.5 m/s) ahead stay on the map."""
+    k_start, k_row = jax.random.split(key)
+    _, _, vx = env.sample_start(params, k_start)
+    tile = jnp.stack([jnp.zeros((), jnp.int32), jax.random.randint(k_row, (), 0, env.tiles_shape[1])])
+    return tile, jnp.zeros(()), vx
+
+
 def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "flat",
                     command: Optional[float] = None) -> dict:
     """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise).
 
-    layout 'flat': speed tracking at `command` (default the tier speed), facing +x; 'train': the
-    tier's own training terrain at a random level and the tier's random commands, each robot
-    walking along its level (`own_terrain_start`). Returns mean forward speed (body frame, over the
-    steps before the episode ended), its spread over robots, the fall fraction, the fraction that
-    left the map (an end but not a fall, as in training; `own_terrain_start` makes it rare), and
-    (train layout) the episodes and falls on each terrain level."""
+    layout 'flat': speed tracking at `command` (default the tier speed) from the first column of
+    tiles, facing +x (`first_column_start`); 'train': the tier's own training terrain at a random
+    level and the tier's random commands, each robot walking along its level (`own_terrain_start`).
+    Returns mean forward speed (body frame, over the steps before the episode ended), its spread
+    over robots, the fall fraction, the fraction that left the map (an end but not a fall, as in
+    training; both starts leave room for 10 s), and (train layout) the episodes and falls on each
+    terrain level."""
     policy = load_policy(path)
     cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
                        "noise_level": 0.0, "auto_reset": False, "random_heading": False,
@@ -684,13 +694,14 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     @jax.jit
     def run(key):
         keys = jax.random.split(key, episodes)
-        if layout == "train":
-            def start(k):
-                k_start, k_reset = jax.random.split(k)
-                return env.reset_to(env_params, k_reset, *own_terrain_start(env, env_params, k_start))
-            state = jax.vmap(start)(keys)
-        else:
-            state = jax.vmap(env.reset, (None, 0))(env_params, keys)
+
+        def start(k):
+            k_start, k_reset = jax.random.split(k)
+            tile, yaw, vx0 = own_terrain_start(env, env_params, k_start) if layout == "train" else \
+                first_column_start(env, env_params, k_start)
+            return env.reset_to(env_params, k_reset, tile, yaw, vx0)
+
+        state = jax.vmap(start)(keys)
         if layout == "flat":
             state = jax.vmap(env.set_command, (0, None))(state, vx)
 

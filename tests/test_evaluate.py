@@ -127,6 +127,8 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
         assert any(line.startswith(f"| {m} |") and f"| {paper} |" in line for line in table.splitlines())
     data = json.loads((out / "table4.json").read_text())
     assert data["meta"]["seeds"] == [1000, 1001]
+    assert data["meta"]["selector_trained_over_these_experts"] == {"single": True, "four": True}
+    assert "trained over other expert checkpoints" not in run.stdout + table
     for m in ("1", "4", "5", "6"):
         r = data["methods"][m]
         assert r["routes"] == 2 and len(r["per_map_m"]) == 2
@@ -231,3 +233,46 @@ def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
     row_axis = np.asarray(params.tile_centers)[0, -1] - np.asarray(params.tile_centers)[0, 0]
     across = np.array([-row_axis[1], row_axis[0]]) / np.linalg.norm(row_axis)
     np.testing.assert_allclose((end - start) @ across, 0.0, atol=1e-3)
+
+
+def test_a_selector_over_other_experts_is_noticed(random_checkpoints):
+    root = random_checkpoints
+    sel = ddqn_speed.load_selector(root / "selectors" / "four" / "checkpoint.msgpack")
+    _, _, files = ddqn_speed.load_experts(root / "experts", TIERS)
+    assert evaluate.selector_trained_over(sel, files)
+    retrained = [dict(f, sha256="0" * 64) if f["speed"] == 0.5 else f for f in files]
+    assert not evaluate.selector_trained_over(sel, retrained)
+    single = ddqn_speed.load_selector(root / "selectors" / "single" / "checkpoint.msgpack")
+    assert evaluate.selector_trained_over(single, retrained)  # it uses the 2.5 m/s expert only
+
+
+def test_flat_starts_leave_10_s_at_3_5_m_s_on_the_map():
+    env, params = go1_env.make_env(go1_env.EnvConfig(tier=3.5, terrain=go1_env.TerrainConfig(layout="flat")))
+    tile, yaw, _ = jax.vmap(ppo_expert.first_column_start, (None, None, 0))(
+        env, params, jax.random.split(jax.random.PRNGKey(0), 64))
+    tile = np.asarray(tile)
+    assert (tile[:, 0] == 0).all() and len(np.unique(tile[:, 1])) == env.tiles_shape[1]
+    start = np.asarray(params.tile_centers)[tile[:, 0], tile[:, 1]]
+    np.testing.assert_allclose(np.asarray(yaw), 0.0)
+    assert (start[:, 0] + 35.0 < float(params.bounds[1]) - 2.0).all()
+
+
+def test_speed_report_judges_each_target(monkeypatch, tmp_path):
+    """The speed-tracking table's verdicts (within 10% of the command; >= 3.0 m/s for 3.5), with
+    the expert rollouts replaced by fixed numbers."""
+    flat = {0.5: 0.56, 1.5: 1.36, 2.5: 2.2, 3.5: 3.05}  # 12% fast, 9% slow, 12% slow, >= 3.0
+
+    def fake(path, episodes, layout="flat"):
+        tier = float(Path(path).parent.name)
+        if layout == "flat":
+            return {"mean_speed": flat[tier], "std_speed": 0.01, "fall_rate": 0.0, "left_map_rate": 0.0}
+        return {"fall_rate": 0.25, "left_map_rate": 0.0, "episodes_by_level": [2, 2], "falls_by_level": [0, 1]}
+
+    monkeypatch.setattr(ppo_expert, "evaluate_expert", fake)
+    evaluate.speed_report(evaluate.Args(expert_dir=str(tmp_path), track_episodes=4), tmp_path)
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
+            for line in (tmp_path / "speed_tracking.md").read_text().splitlines() if line.startswith("| ") and "Expert" not in line}
+    assert [rows[t][3] for t in ("0.5", "1.5", "2.5", "3.5")] == ["no", "yes", "no", "yes"]
+    assert rows["3.5"][4] == "25.0%" and rows["3.5"][5] == "0/2 / 1/2"
+    saved = json.loads((tmp_path / "speed_tracking.json").read_text())
+    assert [r["tier"] for r in saved] == list(TIERS)
