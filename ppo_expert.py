@@ -632,9 +632,10 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env, env_params,
             levels = saved_levels
         else:
             levels = np.random.default_rng(int(payload["iteration"])).choice(saved_levels, args.num_envs)
-        keys = np.asarray(jax.random.split(jax.random.fold_in(key, 1), args.num_envs))  # host arrays: the
-        reset = jax.jit(jax.vmap(env.reset_at_level, (None, 0, 0)), out_shardings=env_sharding)  # same in
-        ts = ts.replace(env_state=reset(env_params, keys, levels))  # every process
+        # keys and levels are host arrays, the same in every process; the robots land on env_sharding
+        keys = np.asarray(jax.random.split(jax.random.fold_in(key, 1), args.num_envs))
+        reset = jax.jit(jax.vmap(env.reset_at_level, (None, 0, 0)), out_shardings=env_sharding)
+        ts = ts.replace(env_state=reset(env_params, keys, levels))
         print(f"note: no matching {env_file.name} next to {path}; the robots start fresh episodes "
               f"at their saved terrain levels (mean {levels.mean():.2f})")
     elif not exact:
