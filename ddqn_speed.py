@@ -244,6 +244,13 @@ def expert_path(expert_dir, speed) -> Path:
     return Path(expert_dir) / f"{speed}" / "checkpoint.msgpack"
 
 
+def same_experts(trained_over: list[dict], files: list[dict]) -> bool:
+    """Whether `files` (as `load_experts` lists them) hold, for each expert speed a selector was
+    trained over, the very checkpoint file it was trained over (same sha256)."""
+    sha = {float(f["speed"]): f["sha256"] for f in files}
+    return all(sha.get(float(f["speed"])) == f["sha256"] for f in trained_over)
+
+
 def load_experts(expert_dir, speeds) -> tuple[Experts, tuple[int, ...], list[dict]]:
     """Load the experts of `speeds` (checking each file's tier and shapes) and stack them."""
     policies, files = [], []
@@ -526,7 +533,7 @@ def restore(path, args: Args, ts: TrainState, files: list[dict], env_params) -> 
              ("num_maps", args.num_maps)) if saved_args.get(k) != v]
     if args.experts == "single" and float(payload["expert_speed"]) != args.expert_speed:
         diff.append(f"expert_speed: {payload['expert_speed']} vs {args.expert_speed}")
-    if [f["sha256"] for f in json.loads(payload["expert_files"])] != [f["sha256"] for f in files]:
+    if not same_experts(json.loads(payload["expert_files"]), files):
         diff.append("the expert checkpoints are not the ones it was trained over")
     if diff:
         raise CheckpointError(f"cannot resume {path}: it differs from this run in " + "; ".join(diff))

@@ -240,6 +240,33 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
 # Tables and figures
 # ----------------------------------------------------------------------------------------------
 
+def eval_maps(cfg: go1_env.EnvConfig, seeds, extra_terrains=()) -> tuple[go1_env.Go1Env, go1_env.EnvParams]:
+    """The env and the stacked params of the evaluation maps of `seeds`, then of `extra_terrains`."""
+    env, first = go1_env.make_env(cfg, seed=seeds[0])
+    terrains = [terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s)) for s in seeds[1:]]
+    return env, ddqn_speed.stack_params([first] + [env.make_params(t) for t in [*terrains, *extra_terrains]])
+
+
+def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hidden: dict, chunks: int,
+                noise_seed: int = 0, command_rule: Optional[Callable] = None) -> tuple[tuple, dict]:
+    """All routes of `plan` for 10 s, in `chunks` compiled calls with progress between them.
+    Returns the final carry (state, alive, fell, fall_type, by_type) and the trace [T, maps, R, ...]
+    on the host, with the spawn points' x as trace["start_x"] [maps, R]."""
+    start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, DECISIONS // chunks, noise_seed, command_rule)
+    carry = start(params)
+    start_x = np.asarray(carry[0].data.qpos[..., 0])
+    traces = []
+    for c in range(chunks):
+        t = time.time()
+        carry, trace = chunk(params, experts, sels, carry)
+        traces.append(jax.device_get(trace))
+        done = (c + 1) * DECISIONS // chunks * 0.4
+        print(f"  simulated {done:4.1f} s of 10 s ({time.time() - t:.1f} s{' incl. compile' if c == 0 else ''})",
+              flush=True)
+    trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
+    return jax.device_get(carry), {**trace, "start_x": start_x}
+
+
 def route_distance(start_x, x, alive) -> np.ndarray:
     """Displacement along the initial heading (+x), frozen at the step a robot's episode ended.
 
@@ -485,12 +512,6 @@ def load_selector(path, experts_kind: str, command: str, seeds) -> ddqn_speed.Se
     return sel
 
 
-def selector_trained_over(sel: ddqn_speed.Selector, files: list[dict]) -> bool:
-    """Whether the expert checkpoints in use are the very ones the selector was trained over."""
-    sha = {float(f["speed"]): f["sha256"] for f in files}
-    return all(sha.get(float(f["speed"])) == f["sha256"] for f in sel.expert_files)
-
-
 def evaluate(args: Args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -503,46 +524,32 @@ def evaluate(args: Args) -> dict:
                                                           f"--out-dir {Path(args.selector_single).parent}", args.seeds)
         sels["single"], q_hidden["single"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector single"] = ddqn_speed.file_sha256(args.selector_single)
-        same_experts["single"] = selector_trained_over(s, files)
+        same_experts["single"] = ddqn_speed.same_experts(s.expert_files, files)
     if 6 in args.methods:
         s = load_selector(args.selector_four, "four", f"python ddqn_speed.py --out-dir {Path(args.selector_four).parent}", args.seeds)
         sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
         checkpoints["selector four"] = ddqn_speed.file_sha256(args.selector_four)
-        same_experts["four"] = selector_trained_over(s, files)
+        same_experts["four"] = ddqn_speed.same_experts(s.expert_files, files)
     for kind, same in same_experts.items():
         if not same:
             print(f"note: the '{kind}' selector was trained over other expert checkpoints than those in "
                   f"{args.expert_dir} (sha256 differ); it drives these experts as they are")
 
     cfg = eval_env_config(args.noise_level, args.difficulty)
-    env, first = go1_env.make_env(cfg, seed=args.seeds[0])
-    params = [first] + [env.make_params(terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s)))
-                        for s in args.seeds[1:]]
     step_x, depth = cfg.terrain.tile_size + 1.0, 1.0  # 5 m ahead of the first column's centres
     step_terrain = None
     if args.figures:
         flat = terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, layout="flat"))
         step_terrain = terrain_lib.add_step_obstacle(flat, step_x, depth, args.step_height)
-        params.append(env.make_params(step_terrain))
-    params = ddqn_speed.stack_params(params)
+    env, params = eval_maps(cfg, args.seeds, [step_terrain] if args.figures else [])
     plan = make_plan(args.methods, args.episodes)
     print(f"Table 4: methods {list(args.methods)} x {len(args.seeds)} maps x {args.episodes} routes = "
           f"{plan.route.size * len(args.seeds)} robots{' + the Figure 5 step map' if args.figures else ''}, "
           f"{jax.devices()[0].platform}")
-    start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, DECISIONS // args.chunks, args.noise_seed)
-    carry = start(params)
-    start_x = np.asarray(carry[0].data.qpos[..., 0])  # [maps, R] spawn points
-    traces = []
-    for c in range(args.chunks):
-        t = time.time()
-        carry, trace = chunk(params, experts, sels, carry)
-        traces.append(jax.device_get(trace))
-        done = (c + 1) * DECISIONS // args.chunks * 0.4
-        print(f"  simulated {done:4.1f} s of 10 s ({time.time() - t:.1f} s{' incl. compile' if c == 0 else ''})",
-              flush=True)
-    state, alive, fell, fall_type, by_type = jax.device_get(carry)
-    trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
-    dist = route_distance(start_x, trace["qpos"][..., 0], trace["alive"])
+    carry, trace = run_rollout(env, plan, params, experts, actor_hidden, sels, q_hidden, args.chunks,
+                               args.noise_seed)
+    state, alive, fell, fall_type, by_type = carry
+    dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     ne = len(args.seeds)
     results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne],
                         trace["command"][:, :ne], trace["alive"][:, :ne])

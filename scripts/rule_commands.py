@@ -14,7 +14,6 @@ gain with these experts. Same maps, routes, noise, rollout and distance measure 
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -28,7 +27,6 @@ import numpy as np
 
 import ddqn_speed
 import evaluate
-import go1_env
 import terrain as terrain_lib
 from go1_env import EnvError
 from ppo_expert import CheckpointError
@@ -72,10 +70,7 @@ class Args:
 
 def run(args: Args) -> dict:
     experts, actor_hidden, _ = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    cfg = evaluate.eval_env_config(args.noise_level)
-    env, first = go1_env.make_env(cfg, seed=args.seeds[0])
-    params = ddqn_speed.stack_params([first] + [
-        env.make_params(terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s))) for s in args.seeds[1:]])
+    env, params = evaluate.eval_maps(evaluate.eval_env_config(args.noise_level), args.seeds)
     # one robot per (rule, route); no fixed command, selector or fixed expert: the rule's tier
     # sets the command and so the expert, as in method 6
     rule = np.repeat(np.arange(len(RULES)), args.routes)
@@ -90,21 +85,12 @@ def run(args: Args) -> dict:
         here, ahead = type_under(params, xy), type_under(params, xy + jnp.array([args.ahead, 0.0]))
         return jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
 
-    chunks = 5
-    start, chunk = evaluate.make_rollout(env, plan, actor_hidden, {}, evaluate.DECISIONS // chunks,
-                                         command_rule=command_rule)
     print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes, {jax.devices()[0].platform}", flush=True)
     t = time.time()
-    carry = start(params)
-    start_x = np.asarray(carry[0].data.qpos[..., 0])
-    traces = []
-    for c in range(chunks):
-        carry, trace = chunk(params, experts, {}, carry)
-        traces.append(jax.device_get({k: trace[k] for k in ("qpos", "alive")}))
-        print(f"  simulated {(c + 1) * evaluate.DECISIONS // chunks * 0.4:4.1f} s of 10 s", flush=True)
-    fell = np.asarray(carry[2])
-    x = np.concatenate([tr["qpos"][..., 0] for tr in traces])
-    dist = evaluate.route_distance(start_x, x, np.concatenate([tr["alive"] for tr in traces]))  # [maps, robots]
+    carry, trace = evaluate.run_rollout(env, plan, params, experts, actor_hidden, {}, {}, chunks=5,
+                                        command_rule=command_rule)
+    fell = carry[2]
+    dist = evaluate.route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])  # [maps, robots]
     out = {}
     for i, name in enumerate(RULES):
         per_map = dist[:, rule == i].mean(axis=1)

@@ -239,11 +239,11 @@ def test_a_selector_over_other_experts_is_noticed(random_checkpoints):
     root = random_checkpoints
     sel = ddqn_speed.load_selector(root / "selectors" / "four" / "checkpoint.msgpack")
     _, _, files = ddqn_speed.load_experts(root / "experts", TIERS)
-    assert evaluate.selector_trained_over(sel, files)
+    assert ddqn_speed.same_experts(sel.expert_files, files)
     retrained = [dict(f, sha256="0" * 64) if f["speed"] == 0.5 else f for f in files]
-    assert not evaluate.selector_trained_over(sel, retrained)
+    assert not ddqn_speed.same_experts(sel.expert_files, retrained)
     single = ddqn_speed.load_selector(root / "selectors" / "single" / "checkpoint.msgpack")
-    assert evaluate.selector_trained_over(single, retrained)  # it uses the 2.5 m/s expert only
+    assert ddqn_speed.same_experts(single.expert_files, retrained)  # it uses the 2.5 m/s expert only
 
 
 def test_flat_starts_leave_10_s_at_3_5_m_s_on_the_map():
