@@ -577,20 +577,29 @@ def speed_report(args: Args, out: Path) -> None:
         path = ddqn_speed.expert_path(args.expert_dir, s)
         flat = ppo_expert.evaluate_expert(path, args.track_episodes, layout="flat")
         rough = ppo_expert.evaluate_expert(path, args.track_episodes, layout="train")
-        rows.append((s, flat, rough))
+        # a handover: the selector gives this expert a robot running at the top tier's speed
+        handover = ppo_expert.evaluate_expert(path, args.track_episodes, layout="train", command=s,
+                                              start_speed=TIERS[-1])
+        rows.append((s, flat, rough, handover))
         print(f"  expert {s}: flat {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} m/s at {s} m/s, "
-              f"falls on its terrain {rough['fall_rate']:.1%}", flush=True)
+              f"falls on its terrain {rough['fall_rate']:.1%}, after a handover at {TIERS[-1]} m/s "
+              f"{handover['fall_rate']:.1%}", flush=True)
     lines = [f"Speed tracking of the experts: {args.track_episodes} episodes of 10 s each, deterministic policy.", "",
              "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: falls | "
-             "falls / episodes on level " + " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"]))) + " |",
-             "|---|---|---|---|---|---|"]
-    for s, flat, rough in rows:
+             "falls / episodes on level " + " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"]))) +
+             f" | Own terrain, handover (starts at {TIERS[-1]} m/s, commanded the tier speed): falls |",
+             "|---|---|---|---|---|---|---|"]
+    for s, flat, rough, handover in rows:
         ok = abs(flat["mean_speed"] - s) <= 0.1 * s if s < 3.5 else flat["mean_speed"] >= 3.0
         by_level = " / ".join(f"{f}/{n}" for f, n in zip(rough["falls_by_level"], rough["episodes_by_level"]))
         lines.append(f"| {s} | {s} | {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} | {'yes' if ok else 'no'} | "
-                     f"{rough['fall_rate']:.1%} | {by_level} |")
+                     f"{rough['fall_rate']:.1%} | {by_level} | {handover['fall_rate']:.1%} |")
+    lines += ["", "Own terrain: the tier's training map, every level, the tier's random commands, from rest. "
+              f"Handover: the same starts, but the trunk already moving forward at {TIERS[-1]} m/s and the "
+              "command the tier's speed, as when method 6's selector slows a running robot down."]
     (out / "speed_tracking.md").write_text("\n".join(lines) + "\n")
-    (out / "speed_tracking.json").write_text(json.dumps([{"tier": s, "flat": f, "train": r} for s, f, r in rows], indent=1))
+    (out / "speed_tracking.json").write_text(json.dumps(
+        [{"tier": s, "flat": f, "train": r, "handover": h} for s, f, r, h in rows], indent=1))
     print("\n".join(lines))
 
 

@@ -172,6 +172,13 @@ class EnvConfig:
     down after a fall or a poor one (legged_gym's terrain curriculum)."""
     max_init_level: int = 2
     """Train layout: initial levels are drawn from 0..max_init_level."""
+    start_speed_max: float = 0.0
+    """Handover starts: a `start_speed_fraction` share of the episodes that `reset` and the
+    auto-reset begin have the trunk already moving forward, at U(0, start_speed_max) m/s along its
+    heading, as when the selector hands a running robot to a slower expert. 0 = every episode
+    starts at rest (legged_gym). Episodes placed with `reset_to` (evaluation) start at rest."""
+    start_speed_fraction: float = 0.5
+    """Share of the episodes that get a handover start when start_speed_max > 0."""
     auto_reset: bool = True
     """Reset a robot inside `step` when its episode ends. evaluate.py and the selector turn it off
     and reset on their own schedule."""
@@ -186,6 +193,9 @@ class EnvConfig:
             raise EnvError(f"ctrl_dt {self.ctrl_dt} s must be a whole multiple of sim_dt {self.sim_dt} s")
         if not 0.0 <= self.tier_speed_fraction <= 1.0:
             raise EnvError(f"tier_speed_fraction {self.tier_speed_fraction}: must lie in [0, 1]")
+        if self.start_speed_max < 0 or not 0.0 <= self.start_speed_fraction <= 1.0:
+            raise EnvError(f"start_speed_max {self.start_speed_max} must be >= 0 and start_speed_fraction "
+                           f"{self.start_speed_fraction} must lie in [0, 1]")
         if self.terrain.layout == "train" and self.terrain.tier != self.tier:
             object.__setattr__(self, "terrain", dataclasses.replace(self.terrain, tier=self.tier))
 
@@ -483,10 +493,20 @@ class Go1Env:
             yaw = jnp.zeros(())
         return tile, yaw, self.sample_command(params, k_cmd)
 
+    def sample_start_speed(self, key) -> jax.Array:
+        """The trunk's initial forward speed (m/s) of a fresh episode: 0, or a handover start."""
+        if self.cfg.start_speed_max <= 0:
+            return jnp.zeros(())
+        k_on, k_v = jax.random.split(key)
+        v0 = jax.random.uniform(k_v, maxval=self.cfg.start_speed_max)
+        return jnp.where(jax.random.uniform(k_on) < self.cfg.start_speed_fraction, v0, 0.0)
+
     def reset(self, params: EnvParams, key: jax.Array) -> State:
         """A fresh episode from `sample_start`."""
         key, k_start = jax.random.split(key)
-        return self.reset_to(params, key, *self.sample_start(params, k_start))
+        # fold_in, not another split: the other draws stay those of a run without handover starts
+        v0 = self.sample_start_speed(jax.random.fold_in(k_start, 1))
+        return self.reset_to(params, key, *self.sample_start(params, k_start), v0=v0)
 
     def reset_at_level(self, params: EnvParams, key: jax.Array, level: jax.Array) -> State:
         """Train layout: a fresh episode like `reset`, on a terrain level of our choice (a [] int).
@@ -494,10 +514,12 @@ class Go1Env:
         key, k_start = jax.random.split(key)
         tile, yaw, vx = self.sample_start(params, k_start)
         level = jnp.clip(level, 0, self.tiles_shape[0] - 1)
-        return self.reset_to(params, key, tile.at[0].set(level), yaw, vx)
+        v0 = self.sample_start_speed(jax.random.fold_in(k_start, 1))
+        return self.reset_to(params, key, tile.at[0].set(level), yaw, vx, v0=v0)
 
-    def reset_to(self, params: EnvParams, key, tile, yaw, vx) -> State:
-        """A fresh episode at a given tile (int [2]), heading (rad) and forward command (m/s)."""
+    def reset_to(self, params: EnvParams, key, tile, yaw, vx, v0=0.0) -> State:
+        """A fresh episode at a given tile (int [2]), heading (rad) and forward command (m/s), the
+        trunk moving forward at v0 m/s (default: at rest)."""
         key, k_xy, k_obs = jax.random.split(key, 3)
         jitter = jax.random.uniform(k_xy, (2,), minval=-1.0, maxval=1.0) * self.cfg.spawn_jitter
         xy = params.tile_centers[tile[0], tile[1]] + jitter
@@ -506,7 +528,7 @@ class Go1Env:
         under = xy + jnp.stack([c * fp[:, 0] - s * fp[:, 1], s * fp[:, 0] + c * fp[:, 1]], -1)
         z = jnp.max(self.terrain_height(params, under)) + self.cfg.spawn_height
         qpos = jnp.concatenate([xy, z[None], yaw_quat(yaw), jnp.asarray(self.default_pose)])
-        qvel = jnp.zeros(params.model.nv)
+        qvel = jnp.zeros(params.model.nv).at[:2].set(v0 * jnp.stack([c, s]))  # world-frame linear velocity
         data = params.data0.replace(qpos=qpos, qvel=qvel, ctrl=jnp.zeros(params.model.nu),
                                     qacc_warmstart=jnp.zeros(params.model.nv), time=jnp.zeros(()))
         command = jnp.array([vx, 0.0, 0.0])
@@ -529,7 +551,8 @@ class Go1Env:
         tile, yaw, vx = self.sample_start(params, k_start)
         if self.cfg.terrain.layout == "train" and self.cfg.curriculum:
             tile = self._next_tile(state, tile[1], k_level)
-        fresh = self.reset_to(params, k_new, tile, yaw, vx)
+        v0 = self.sample_start_speed(jax.random.fold_in(k_start, 1))
+        fresh = self.reset_to(params, k_new, tile, yaw, vx, v0=v0)
         fresh = fresh.replace(metrics=state.metrics)  # keep this step's metrics for logging
         out = jax.tree.map(lambda a, b: jnp.where(mask, a, b), fresh, state)
         # the flags, reward and final observation describe the step that just ended

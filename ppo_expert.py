@@ -97,7 +97,8 @@ class Args:
     """Wall-clock seconds between checkpoints (one is also written at the end)."""
     eval: Optional[str] = None
     """Evaluate this checkpoint instead of training: speed tracking on flat ground and the fall rate
-    on the tier's training terrain (eval_episodes episodes each, deterministic policy)."""
+    on the tier's training terrain, from rest and after a handover (the trunk starting at 3.5 m/s)
+    (eval_episodes episodes each, deterministic policy)."""
     eval_episodes: int = 256
     """Episodes per evaluation."""
     coordinator_address: Optional[str] = None
@@ -672,12 +673,14 @@ def first_column_start(env: go1_env.Go1Env, params, key) -> tuple[jax.Array, jax
 
 
 def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "flat",
-                    command: Optional[float] = None) -> dict:
+                    command: Optional[float] = None, start_speed: float = 0.0) -> dict:
     """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise).
 
     layout 'flat': speed tracking at `command` (default the tier speed) from the first column of
     tiles, facing +x (`first_column_start`); 'train': the tier's own training terrain at a random
-    level and the tier's random commands, each robot walking along its level (`own_terrain_start`).
+    level and the tier's random commands (or `command`), each robot walking along its level
+    (`own_terrain_start`). start_speed > 0: a handover, the trunk already moving forward at that
+    speed (m/s) at the start, as when the selector hands a running robot to this expert.
     Returns mean forward speed (body frame, over the steps before the episode ended), its spread
     over robots, the fall fraction, the fraction that left the map (an end but not a fall, as in
     training; both starts leave room for 10 s), and (train layout) the episodes and falls on each
@@ -700,10 +703,10 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
             k_start, k_reset = jax.random.split(k)
             tile, yaw, vx0 = own_terrain_start(env, env_params, k_start) if layout == "train" else \
                 first_column_start(env, env_params, k_start)
-            return env.reset_to(env_params, k_reset, tile, yaw, vx0)
+            return env.reset_to(env_params, k_reset, tile, yaw, vx0, v0=start_speed)
 
         state = jax.vmap(start)(keys)
-        if layout == "flat":
+        if layout == "flat" or command is not None:
             state = jax.vmap(env.set_command, (0, None))(state, vx)
 
         def body(carry, _):
@@ -726,7 +729,7 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
         return ~fell, left_map, speed_sum / jnp.maximum(steps, 1), state.command[:, 0], state.tile[:, 0]
 
     alive, left_map, speed, commands, level = jax.device_get(run(jax.random.PRNGKey(seed)))
-    out = {"tier": policy.tier, "layout": layout, "episodes": episodes,
+    out = {"tier": policy.tier, "layout": layout, "episodes": episodes, "start_speed": float(start_speed),
            "command": float(vx) if layout == "flat" else float(np.mean(commands)),
            "mean_speed": float(speed.mean()), "std_speed": float(speed.std()),
            "fall_rate": float(1.0 - alive.mean()), "left_map_rate": float(left_map.mean())}
@@ -915,6 +918,9 @@ def main(args: Args) -> None:
     if args.eval:
         flat = evaluate_expert(args.eval, args.eval_episodes, layout="flat")
         rough = evaluate_expert(args.eval, args.eval_episodes, layout="train")
+        top = terrain_lib.TIERS[-1]  # the selector hands over robots running at up to the top speed
+        handover = evaluate_expert(args.eval, args.eval_episodes, layout="train", command=flat["tier"],
+                                   start_speed=top)
         print(f"expert {flat['tier']} m/s, {args.eval_episodes} episodes of 10 s, deterministic policy")
         print(f"  flat ground, command {flat['command']:.2f} m/s: mean forward speed "
               f"{flat['mean_speed']:.3f} +- {flat['std_speed']:.3f} m/s, falls {flat['fall_rate']:.3f}")
@@ -922,6 +928,8 @@ def main(args: Args) -> None:
               f"mean speed {rough['mean_speed']:.3f} m/s at mean command {rough['command']:.2f}")
         print("  falls by terrain level: " + ", ".join(
             f"{i}: {f}/{n}" for i, (f, n) in enumerate(zip(rough["falls_by_level"], rough["episodes_by_level"]))))
+        print(f"  own training terrain, handover (trunk starting at {top} m/s, command {flat['tier']} m/s): "
+              f"falls {handover['fall_rate']:.3f}")
         return
     init_distributed(args)
     train(args)

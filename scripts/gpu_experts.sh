@@ -7,11 +7,14 @@
 # each tier's checkpoint, log, curve and console log are packed into $OUT/expert_<speed>.tar.
 # EXPERT_ARGS (optional) is appended to the four command lines, e.g. EXPERT_ARGS="--env.max-init-level 4"
 # for a resume from checkpoints written before they saved the robots' terrain levels.
+# TIERS (optional, default "0.5 1.5 2.5 3.5") picks the tiers to train; the GPU's memory is split
+# evenly between them.
 set -uo pipefail
 secs=${1:?usage: scripts/gpu_experts.sh SECONDS [NUM_ENVS]}; envs=${2:-4096}; extra=${EXPERT_ARGS:-}
+tiers=${TIERS:-0.5 1.5 2.5 3.5}; n=$(echo $tiers | wc -w)
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
-       XLA_PYTHON_CLIENT_MEM_FRACTION=0.22 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
-tiers="0.5 1.5 2.5 3.5"
+       XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.88 / $n, 2))") \
+       JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 for s in $tiers; do
   d=runs/ppo_$s
   if [ ! -f $d/checkpoint.msgpack ]; then mkdir -p $d && cp assets/experts/$s/{checkpoint.msgpack,log.csv,train.log} $d/; fi

@@ -6,6 +6,8 @@
 # With $OUT set, each selector's files are packed into $OUT/selector_<four|single>.tar.
 # SELECTOR_ARGS (optional) is appended to both ddqn_speed.py command lines, e.g.
 # SELECTOR_ARGS="--env.terrain.eval-difficulty 1 1" for the full-difficulty maps of the shipped selectors.
+# SELECTORS (optional, default "four single") picks the selectors to train, e.g. SELECTORS=four when
+# only the experts other than the 2.5 m/s one changed.
 set -uo pipefail
 iters=${1:?usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES] [SECONDS]}
 envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}; extra=${SELECTOR_ARGS:-}
@@ -15,12 +17,12 @@ for s in 0.5 1.5 2.5 3.5; do
   src=runs/ppo_$s/checkpoint.msgpack; [ -f $src ] || src=assets/experts/$s/checkpoint.msgpack
   mkdir -p runs/experts/$s && cp $src runs/experts/$s/
 done
-for m in four single; do
+for m in ${SELECTORS:-four single}; do
   timeout -s TERM -k 60 $secs python3 ddqn_speed.py --experts $m --expert-speed 2.5 --expert-dir runs/experts \
       --num-envs $envs --iterations $iters --updates-per-iteration $updates --out-dir runs/sel_$m $extra > runs/sel_$m.log 2>&1 &
 done
 wait
-for m in four single; do
+for m in ${SELECTORS:-four single}; do
   cp runs/sel_$m.log runs/sel_$m/train.log
   [ -n "${OUT:-}" ] && tar -cf $OUT/selector_$m.tar -C runs/sel_$m checkpoint.msgpack log.csv curve.png choices.md choices.png train.log
   tail -3 runs/sel_$m.log

@@ -39,6 +39,7 @@ RULES = {
     "3.5 m/s everywhere (method 4's commands)": FAST,
     "2.5 m/s on stepping stones": {**FAST, "stepping": 2},
     "1.5 m/s on stepping stones": {**FAST, "stepping": 1},
+    "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)": {**FAST, "stepping": 0},
     "2.5 m/s on stepping stones and pyramids": {**FAST, "stepping": 2, "concave": 2, "convex": 2},
     "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in TYPES},
 }

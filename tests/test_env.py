@@ -2,6 +2,7 @@
 each reward term against a hand-computed case, termination / truncation / auto-reset, commands and
 the terrain curriculum."""
 
+import dataclasses
 import math
 
 import jax
@@ -132,6 +133,35 @@ def test_train_reset_and_step(train_env):
     out = train_env.step(train_env.params, state, jnp.zeros((N, 12)))
     assert out.obs.shape == (N, go1_env.OBS_SIZE)
     assert np.all(np.isfinite(np.asarray(out.obs)))
+
+
+def test_handover_starts(train_env):
+    """start_speed_max: a share of the fresh episodes (reset and the auto-reset) start with the trunk
+    moving forward along the heading; the other draws are those of the default config."""
+    n = 64
+    cfg = dataclasses.replace(train_env.env.cfg, start_speed_max=2.0, start_speed_fraction=0.5)
+    env = go1_env.Go1Env(cfg, train_env.terrain)
+    keys = jax.random.split(jax.random.key(11), n)
+    rest = train_env.reset(train_env.params, keys)
+    np.testing.assert_array_equal(np.asarray(rest.data.qvel), 0.0)
+    moving = jax.jit(jax.vmap(env.reset, (None, 0)))(train_env.params, keys)
+    for name in ("tile", "heading", "command"):
+        np.testing.assert_array_equal(np.asarray(getattr(moving, name)), np.asarray(getattr(rest, name)))
+    again = jax.jit(jax.vmap(env.reset_where, (None, 0, 0)))(train_env.params, moving, jnp.ones(n, bool))
+    for state in (moving, again):
+        v = np.asarray(state.data.qvel)[:, :2]
+        yaw = np.asarray(state.heading)
+        forward = v[:, 0] * np.cos(yaw) + v[:, 1] * np.sin(yaw)
+        np.testing.assert_allclose(v[:, 0] * -np.sin(yaw) + v[:, 1] * np.cos(yaw), 0.0, atol=1e-5)  # no sideways speed
+        assert np.all((forward >= 0) & (forward <= 2.0))
+        assert 0.25 < np.mean(forward > 0) < 0.75  # about half of the episodes
+        # the observation shows the motion: base linear velocity x2 in the body frame
+        np.testing.assert_allclose(np.asarray(state.obs)[:, 0], 2.0 * forward, atol=0.25)
+    # reset_to (evaluation, ppo_expert.evaluate_expert's handover report) takes the speed as given
+    placed = jax.jit(lambda k: env.reset_to(train_env.params, k, jnp.array([1, 2]), 0.7, 0.5, v0=1.5))(keys[0])
+    np.testing.assert_allclose(np.asarray(placed.data.qvel)[:2], [1.5 * np.cos(0.7), 1.5 * np.sin(0.7)], rtol=1e-6)
+    with pytest.raises(go1_env.EnvError, match="start_speed"):
+        dataclasses.replace(cfg, start_speed_fraction=1.5)
 
 
 def test_observation_noise_is_legged_gyms(train_env, np_scan, unbatch):

@@ -262,10 +262,13 @@ def test_speed_report_judges_each_target(monkeypatch, tmp_path):
     the expert rollouts replaced by fixed numbers."""
     flat = {0.5: 0.56, 1.5: 1.36, 2.5: 2.2, 3.5: 3.05}  # 12% fast, 9% slow, 12% slow, >= 3.0
 
-    def fake(path, episodes, layout="flat"):
+    def fake(path, episodes, layout="flat", command=None, start_speed=0.0):
         tier = float(Path(path).parent.name)
         if layout == "flat":
             return {"mean_speed": flat[tier], "std_speed": 0.01, "fall_rate": 0.0, "left_map_rate": 0.0}
+        if start_speed > 0:  # the handover column: commanded the tier's speed, starting at 3.5 m/s
+            assert command == tier and start_speed == 3.5
+            return {"fall_rate": 0.5, "left_map_rate": 0.0, "episodes_by_level": [2, 2], "falls_by_level": [1, 1]}
         return {"fall_rate": 0.25, "left_map_rate": 0.0, "episodes_by_level": [2, 2], "falls_by_level": [0, 1]}
 
     monkeypatch.setattr(ppo_expert, "evaluate_expert", fake)
@@ -273,6 +276,6 @@ def test_speed_report_judges_each_target(monkeypatch, tmp_path):
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
             for line in (tmp_path / "speed_tracking.md").read_text().splitlines() if line.startswith("| ") and "Expert" not in line}
     assert [rows[t][3] for t in ("0.5", "1.5", "2.5", "3.5")] == ["no", "yes", "no", "yes"]
-    assert rows["3.5"][4] == "25.0%" and rows["3.5"][5] == "0/2 / 1/2"
+    assert rows["3.5"][4] == "25.0%" and rows["3.5"][5] == "0/2 / 1/2" and rows["3.5"][6] == "50.0%"
     saved = json.loads((tmp_path / "speed_tracking.json").read_text())
     assert [r["tier"] for r in saved] == list(TIERS)
