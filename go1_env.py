@@ -176,7 +176,8 @@ class EnvConfig:
     """Handover starts: a `start_speed_fraction` share of the episodes that `reset` and the
     auto-reset begin have the trunk already moving forward, at U(0, start_speed_max) m/s along its
     heading, as when the selector hands a running robot to a slower expert. 0 = every episode
-    starts at rest (legged_gym). Episodes placed with `reset_to` (evaluation) start at rest."""
+    starts at rest (legged_gym). Episodes placed with `reset_to` (evaluation) take their speed
+    as an argument (default: at rest)."""
     start_speed_fraction: float = 0.5
     """Share of the episodes that get a handover start when start_speed_max > 0."""
     auto_reset: bool = True

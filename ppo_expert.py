@@ -596,6 +596,20 @@ def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
     return jax.jit(init), train_chunk, optimizer, replicated, env_sharding
 
 
+def env_changes(payload: dict, args: Args) -> list[str]:
+    """The env settings (`--env.*`) in which this run differs from a checkpoint's, e.g.
+    'start_speed_max: 3.5 -> 0.0'. A resume takes the command line's, so a setting not passed again
+    falls back to its default."""
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+    saved = flat(json.loads(payload["args"])["env"])
+    now = flat(json.loads(json.dumps(dataclasses.asdict(args)))["env"])
+    return [f"{k}: {saved.get(k)} -> {v}" for k, v in now.items() if saved.get(k) != v]
+
+
 def restore_train_state(path, args: Args, init_ts: TrainState, env, env_params,
                         env_sharding) -> tuple[TrainState, dict]:
     """Load a checkpoint into a TrainState shaped like init_ts; refuses another tier or network.
@@ -611,6 +625,10 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env, env_params,
         diff.insert(0, f"tier: {payload['tier']} vs {args.speed}")
     if diff:
         raise CheckpointError(f"cannot resume {path}: it differs from this run in " + "; ".join(diff))
+    changed = env_changes(payload, args)
+    if changed:
+        print(f"note: this run's env settings differ from those {path} trained with (this run's are "
+              "used): " + "; ".join(changed))
     params = serialization.from_state_dict(init_ts.params, payload["params"])
     opt_state = serialization.from_state_dict(init_ts.opt_state, payload["opt_state"])
     norm = serialization.from_state_dict(init_ts.normalizer, payload["normalizer"])

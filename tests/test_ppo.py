@@ -7,6 +7,7 @@ later run, in this process or in a subprocess, loads it.
 """
 
 import csv
+import dataclasses
 import math
 import shutil
 import subprocess
@@ -240,6 +241,19 @@ def test_resume_without_envstate_keeps_the_terrain_levels(ppo_runs, run_train, t
                                      resume=str(d / "checkpoint.msgpack")), record)
     assert "the robots start fresh episodes\n" in out
     assert np.asarray(record[-1].env_state.tile)[:, 0].max() <= 2
+
+
+def test_resume_names_the_env_settings_that_differ(ppo_runs):
+    """A resume runs with the command line's env settings; the ones that differ from the file's are
+    named (a handover setting not passed again would silently fall back to its default)."""
+    payload = ppo_expert.read_blob(ppo_runs.two / "checkpoint.msgpack")
+    args = Args(**TINY)
+    assert ppo_expert.env_changes(payload, args) == []
+    env = dataclasses.replace(args.env, start_speed_max=3.5,
+                              terrain=dataclasses.replace(args.env.terrain, seed=args.env.terrain.seed + 1))
+    changed = ppo_expert.env_changes(payload, dataclasses.replace(args, env=env))
+    assert sorted(changed) == sorted(["start_speed_max: 0.0 -> 3.5",
+                                      f"terrain.seed: {args.env.terrain.seed} -> {args.env.terrain.seed + 1}"])
 
 
 def test_save_load_gives_the_identical_action(ppo_runs):
