@@ -519,17 +519,14 @@ def evaluate(args: Args) -> dict:
     experts, actor_hidden, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
     checkpoints = {f"expert {f['speed']}": f["sha256"] for f in files}
     sels, q_hidden, same_experts = {}, {}, {}
-    if 5 in args.methods:
-        s = load_selector(args.selector_single, "single", "python ddqn_speed.py --experts single --expert-speed 2.5 "
-                                                          f"--out-dir {Path(args.selector_single).parent}", args.seeds)
-        sels["single"], q_hidden["single"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
-        checkpoints["selector single"] = ddqn_speed.file_sha256(args.selector_single)
-        same_experts["single"] = ddqn_speed.same_experts(s.expert_files, files)
-    if 6 in args.methods:
-        s = load_selector(args.selector_four, "four", f"python ddqn_speed.py --out-dir {Path(args.selector_four).parent}", args.seeds)
-        sels["four"], q_hidden["four"] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
-        checkpoints["selector four"] = ddqn_speed.file_sha256(args.selector_four)
-        same_experts["four"] = ddqn_speed.same_experts(s.expert_files, files)
+    for method, kind, path, make in (
+            (5, "single", args.selector_single, "python ddqn_speed.py --experts single --expert-speed 2.5 "),
+            (6, "four", args.selector_four, "python ddqn_speed.py ")):
+        if method in args.methods:
+            s = load_selector(path, kind, make + f"--out-dir {Path(path).parent}", args.seeds)
+            sels[kind], q_hidden[kind] = {"params": s.params, "normalizer": s.normalizer}, s.q_hidden
+            checkpoints[f"selector {kind}"] = ddqn_speed.file_sha256(path)
+            same_experts[kind] = ddqn_speed.same_experts(s.expert_files, files)
     for kind, same in same_experts.items():
         if not same:
             print(f"note: the '{kind}' selector was trained over other expert checkpoints than those in "
@@ -575,19 +572,16 @@ def speed_report(args: Args, out: Path) -> None:
     rows = []
     for s in TIERS:
         path = ddqn_speed.expert_path(args.expert_dir, s)
-        flat = ppo_expert.evaluate_expert(path, args.track_episodes, layout="flat")
-        rough = ppo_expert.evaluate_expert(path, args.track_episodes, layout="train")
-        # a handover: the selector gives this expert a robot running at the top tier's speed
-        handover = ppo_expert.evaluate_expert(path, args.track_episodes, layout="train", command=s,
-                                              start_speed=TIERS[-1])
+        report = ppo_expert.expert_report(path, args.track_episodes)
+        flat, rough, handover = report["flat"], report["train"], report["handover"]
         rows.append((s, flat, rough, handover))
         print(f"  expert {s}: flat {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} m/s at {s} m/s, "
-              f"falls on its terrain {rough['fall_rate']:.1%}, after a handover at {TIERS[-1]} m/s "
+              f"falls on its terrain {rough['fall_rate']:.1%}, after a handover at {ppo_expert.HANDOVER_SPEED} m/s "
               f"{handover['fall_rate']:.1%}", flush=True)
     lines = [f"Speed tracking of the experts: {args.track_episodes} episodes of 10 s each, deterministic policy.", "",
              "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: falls | "
              "falls / episodes on level " + " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"]))) +
-             f" | Own terrain, handover (starts at {TIERS[-1]} m/s, commanded the tier speed): falls |",
+             f" | Own terrain, handover (starts at {ppo_expert.HANDOVER_SPEED} m/s, commanded the tier speed): falls |",
              "|---|---|---|---|---|---|---|"]
     for s, flat, rough, handover in rows:
         ok = abs(flat["mean_speed"] - s) <= 0.1 * s if s < 3.5 else flat["mean_speed"] >= 3.0
@@ -595,7 +589,7 @@ def speed_report(args: Args, out: Path) -> None:
         lines.append(f"| {s} | {s} | {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} | {'yes' if ok else 'no'} | "
                      f"{rough['fall_rate']:.1%} | {by_level} | {handover['fall_rate']:.1%} |")
     lines += ["", "Own terrain: the tier's training map, every level, the tier's random commands, from rest. "
-              f"Handover: the same starts, but the trunk already moving forward at {TIERS[-1]} m/s and the "
+              f"Handover: the same starts, but the trunk already moving forward at {ppo_expert.HANDOVER_SPEED} m/s and the "
               "command the tier's speed, as when method 6's selector slows a running robot down."]
     (out / "speed_tracking.md").write_text("\n".join(lines) + "\n")
     (out / "speed_tracking.json").write_text(json.dumps(

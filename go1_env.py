@@ -494,20 +494,20 @@ class Go1Env:
             yaw = jnp.zeros(())
         return tile, yaw, self.sample_command(params, k_cmd)
 
-    def sample_start_speed(self, key) -> jax.Array:
-        """The trunk's initial forward speed (m/s) of a fresh episode: 0, or a handover start."""
+    def sample_start_speed(self, k_start) -> jax.Array:
+        """The trunk's initial forward speed (m/s) of a fresh episode, 0 or a handover start, from the
+        key `sample_start` took: folded in, not split, so that the other draws stay those of a run
+        without handover starts."""
         if self.cfg.start_speed_max <= 0:
             return jnp.zeros(())
-        k_on, k_v = jax.random.split(key)
+        k_on, k_v = jax.random.split(jax.random.fold_in(k_start, 1))
         v0 = jax.random.uniform(k_v, maxval=self.cfg.start_speed_max)
         return jnp.where(jax.random.uniform(k_on) < self.cfg.start_speed_fraction, v0, 0.0)
 
     def reset(self, params: EnvParams, key: jax.Array) -> State:
         """A fresh episode from `sample_start`."""
         key, k_start = jax.random.split(key)
-        # fold_in, not another split: the other draws stay those of a run without handover starts
-        v0 = self.sample_start_speed(jax.random.fold_in(k_start, 1))
-        return self.reset_to(params, key, *self.sample_start(params, k_start), v0=v0)
+        return self.reset_to(params, key, *self.sample_start(params, k_start), v0=self.sample_start_speed(k_start))
 
     def reset_at_level(self, params: EnvParams, key: jax.Array, level: jax.Array) -> State:
         """Train layout: a fresh episode like `reset`, on a terrain level of our choice (a [] int).
@@ -515,7 +515,7 @@ class Go1Env:
         key, k_start = jax.random.split(key)
         tile, yaw, vx = self.sample_start(params, k_start)
         level = jnp.clip(level, 0, self.tiles_shape[0] - 1)
-        v0 = self.sample_start_speed(jax.random.fold_in(k_start, 1))
+        v0 = self.sample_start_speed(k_start)
         return self.reset_to(params, key, tile.at[0].set(level), yaw, vx, v0=v0)
 
     def reset_to(self, params: EnvParams, key, tile, yaw, vx, v0=0.0) -> State:
@@ -552,7 +552,7 @@ class Go1Env:
         tile, yaw, vx = self.sample_start(params, k_start)
         if self.cfg.terrain.layout == "train" and self.cfg.curriculum:
             tile = self._next_tile(state, tile[1], k_level)
-        v0 = self.sample_start_speed(jax.random.fold_in(k_start, 1))
+        v0 = self.sample_start_speed(k_start)
         fresh = self.reset_to(params, k_new, tile, yaw, vx, v0=v0)
         fresh = fresh.replace(metrics=state.metrics)  # keep this step's metrics for logging
         out = jax.tree.map(lambda a, b: jnp.where(mask, a, b), fresh, state)

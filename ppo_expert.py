@@ -758,6 +758,20 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     return out
 
 
+HANDOVER_SPEED = terrain_lib.TIERS[-1]
+"""The handover report's start speed (m/s): the selector hands over robots running at up to this."""
+
+
+def expert_report(path, episodes: int = 256) -> dict:
+    """The report of an expert (`--eval`, `evaluate.py --track-speed`): 'flat', speed tracking at the
+    tier speed; 'train', falls on its own training terrain from rest; 'handover', the same starts
+    with the trunk moving at HANDOVER_SPEED and the command the tier speed."""
+    flat = evaluate_expert(path, episodes, layout="flat")
+    return {"flat": flat, "train": evaluate_expert(path, episodes, layout="train"),
+            "handover": evaluate_expert(path, episodes, layout="train", command=flat["tier"],
+                                        start_speed=HANDOVER_SPEED)}
+
+
 def _env_config_kwargs(saved: dict) -> dict:
     """EnvConfig keyword arguments from a saved (JSON) config, nested dataclasses rebuilt."""
     kwargs = dict(saved)
@@ -934,11 +948,8 @@ def train(args: Args) -> Path:
 
 def main(args: Args) -> None:
     if args.eval:
-        flat = evaluate_expert(args.eval, args.eval_episodes, layout="flat")
-        rough = evaluate_expert(args.eval, args.eval_episodes, layout="train")
-        top = terrain_lib.TIERS[-1]  # the selector hands over robots running at up to the top speed
-        handover = evaluate_expert(args.eval, args.eval_episodes, layout="train", command=flat["tier"],
-                                   start_speed=top)
+        report = expert_report(args.eval, args.eval_episodes)
+        flat, rough, handover = report["flat"], report["train"], report["handover"]
         print(f"expert {flat['tier']} m/s, {args.eval_episodes} episodes of 10 s, deterministic policy")
         print(f"  flat ground, command {flat['command']:.2f} m/s: mean forward speed "
               f"{flat['mean_speed']:.3f} +- {flat['std_speed']:.3f} m/s, falls {flat['fall_rate']:.3f}")
@@ -946,7 +957,7 @@ def main(args: Args) -> None:
               f"mean speed {rough['mean_speed']:.3f} m/s at mean command {rough['command']:.2f}")
         print("  falls by terrain level: " + ", ".join(
             f"{i}: {f}/{n}" for i, (f, n) in enumerate(zip(rough["falls_by_level"], rough["episodes_by_level"]))))
-        print(f"  own training terrain, handover (trunk starting at {top} m/s, command {flat['tier']} m/s): "
+        print(f"  own training terrain, handover (trunk starting at {HANDOVER_SPEED} m/s, command {flat['tier']} m/s): "
               f"falls {handover['fall_rate']:.3f}")
         return
     init_distributed(args)

@@ -265,7 +265,7 @@ def test_speed_report_judges_each_target(monkeypatch, tmp_path):
     def fake(path, episodes, layout="flat", command=None, start_speed=0.0):
         tier = float(Path(path).parent.name)
         if layout == "flat":
-            return {"mean_speed": flat[tier], "std_speed": 0.01, "fall_rate": 0.0, "left_map_rate": 0.0}
+            return {"tier": tier, "mean_speed": flat[tier], "std_speed": 0.01, "fall_rate": 0.0, "left_map_rate": 0.0}
         if start_speed > 0:  # the handover column: commanded the tier's speed, starting at 3.5 m/s
             assert command == tier and start_speed == 3.5
             return {"fall_rate": 0.5, "left_map_rate": 0.0, "episodes_by_level": [2, 2], "falls_by_level": [1, 1]}
