@@ -9,6 +9,8 @@
 # for a resume from checkpoints written before they saved the robots' terrain levels.
 # TIERS (optional, default "0.5 1.5 2.5 3.5") picks the tiers to train; the GPU's memory is split
 # evenly between them.
+# FRESH=1 (optional) starts a tier whose runs/ppo_<speed> holds no checkpoint from scratch instead of
+# from assets/experts/<speed>; a later call resumes it from runs/ppo_<speed> as usual.
 set -uo pipefail
 secs=${1:?usage: scripts/gpu_experts.sh SECONDS [NUM_ENVS]}; envs=${2:-4096}; extra=${EXPERT_ARGS:-}
 tiers=${TIERS:-0.5 1.5 2.5 3.5}; n=$(echo $tiers | wc -w)
@@ -16,11 +18,15 @@ export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=
        XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.88 / $n, 2))") \
        JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 for s in $tiers; do
-  d=runs/ppo_$s
-  if [ ! -f $d/checkpoint.msgpack ]; then mkdir -p $d && cp assets/experts/$s/{checkpoint.msgpack,log.csv,train.log} $d/; fi
-  echo "=== $(date -u +%FT%TZ) resume for ${secs} s on $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1), $envs robots: python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 --resume $d/checkpoint.msgpack --out-dir $d $extra" >> $d/train.log
+  d=runs/ppo_$s; resume="--resume $d/checkpoint.msgpack"; what=resume
+  if [ ! -f $d/checkpoint.msgpack ]; then
+    mkdir -p $d
+    if [ -n "${FRESH:-}" ]; then resume=""; what="train from scratch"
+    else cp assets/experts/$s/{checkpoint.msgpack,log.csv,train.log} $d/; fi
+  fi
+  echo "=== $(date -u +%FT%TZ) $what for ${secs} s on $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1), $envs robots: python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 $resume --out-dir $d $extra" >> $d/train.log
   timeout -s TERM -k 90 $secs python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 \
-      --resume $d/checkpoint.msgpack --out-dir $d $extra >> $d/train.log 2>&1 &
+      $resume --out-dir $d $extra >> $d/train.log 2>&1 &
 done
 wait
 printf '\n%-5s %6s %13s %9s %6s %11s %7s\n' tier iter env_steps SPS falls vx/cmd cmd_max
