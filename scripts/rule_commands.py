@@ -3,7 +3,8 @@ knows the terrain type, instead of from the DDQN selector?
 
 Each rule maps a terrain type to a tier. Every 0.4 s (the selector's decision interval) a robot
 looks up the tile type under it and `--ahead` metres in front of it and takes the slower of the two
-tiers; the matching expert drives it, as in method 6. The rules see the map's tile types, which the
+tiers; the matching expert drives it, as in method 6 (one rule keeps the 2.5 m/s expert at every
+command instead, as method 5 does). The rules see the map's tile types, which the
 selector does not, so they bound what a selector that slows down on certain terrain types could
 gain with these experts. Same maps, routes, noise, rollout and distance measure as `evaluate.py`
 (`evaluate.make_rollout` with its `command_rule` hook).
@@ -35,14 +36,19 @@ from terrain import TerrainError
 TIERS = evaluate.TIERS
 TYPES = list(evaluate.TERRAIN_TYPES)
 FAST = {name: 3 for name in TYPES}  # tier index 3 = 3.5 m/s everywhere
+METHOD5_EXPERT = "the 2.5 m/s expert commanded 3.5 m/s everywhere (method 5's expert, no selector)"
 RULES = {
     "3.5 m/s everywhere (method 4's commands)": FAST,
+    METHOD5_EXPERT: FAST,
     "2.5 m/s on stepping stones": {**FAST, "stepping": 2},
     "1.5 m/s on stepping stones": {**FAST, "stepping": 1},
     "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)": {**FAST, "stepping": 0},
     "2.5 m/s on stepping stones and pyramids": {**FAST, "stepping": 2, "concave": 2, "convex": 2},
     "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in TYPES},
 }
+# rules whose robots keep one expert whatever the command, as method 5 does; the others run the
+# command's expert, as method 6 does
+ONE_EXPERT = {METHOD5_EXPERT: TIERS.index(2.5)}
 
 
 @dataclass(frozen=True)
@@ -72,12 +78,12 @@ class Args:
 def run(args: Args) -> dict:
     experts, actor_hidden, _ = ddqn_speed.load_experts(args.expert_dir, TIERS)
     env, params = evaluate.eval_maps(evaluate.eval_env_config(args.noise_level), args.seeds)
-    # one robot per (rule, route); no fixed command, selector or fixed expert: the rule's tier
-    # sets the command and so the expert, as in method 6
+    # one robot per (rule, route); no fixed command and no selector: the rule's tier sets the
+    # command and so the expert, as in method 6, except for the ONE_EXPERT rules
     rule = np.repeat(np.arange(len(RULES)), args.routes)
-    none = np.full(rule.size, -1)
-    plan = evaluate.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)), fixed=none,
-                         selector=np.zeros_like(rule), expert=none)
+    expert = np.array([ONE_EXPERT.get(name, -1) for name in RULES])[rule]
+    plan = evaluate.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)),
+                         fixed=np.full(rule.size, -1), selector=np.zeros_like(rule), expert=expert)
     table = jnp.asarray([[r[name] for name in TYPES] for r in RULES.values()])  # [rules, types]
     type_under = ddqn_speed.over_maps(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
 

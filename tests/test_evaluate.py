@@ -1,6 +1,7 @@
 """evaluate.py: the distance measure, the shared routes, a tiny end-to-end run, bad input."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -183,17 +184,28 @@ def test_rule_commands_refuses_bad_input():
         rc.Args(ahead=-1.0)
 
 
-def test_rule_commands_end_to_end(random_checkpoints):
+def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
     rc = _rule_commands()
-    out = rc.run(rc.Args(seeds=(1000,), routes=1, expert_dir=str(random_checkpoints / "experts")))
+    # the random experts share their parameters; give the 2.5 m/s one bent joints, so that a robot
+    # it drives falls over and every rule shows which expert drove its robot
+    experts = tmp_path / "experts"
+    shutil.copytree(random_checkpoints / "experts", experts)
+    payload = ppo_expert.read_blob(experts / "2.5" / "checkpoint.msgpack")
+    last = sorted(payload["params"]["actor"])[-1]
+    payload["params"]["actor"][last]["bias"] = np.full(12, 8.0, np.float32)
+    ppo_expert.write_blob(experts / "2.5" / "checkpoint.msgpack", payload)
+    out = rc.run(rc.Args(seeds=(1000,), routes=1, expert_dir=str(experts)))
     assert list(out) == list(rc.RULES)
     for r in out.values():
         assert r["routes"] == 1 and 0 <= r["falls"] <= 1
         assert -5.0 < r["mean_m"] < 35.0  # no faster than the fastest tier
-    # the rules' tiers pick the experts: 3.5 m/s everywhere and 2.5 m/s everywhere are driven by
-    # two different (random) experts from the first step, so they cannot walk the same distance
-    fast, slow = (out[name]["mean_m"] for name in (list(rc.RULES)[0], list(rc.RULES)[-1]))
-    assert fast != slow
+    fast, method5, slow = (out[name] for name in (list(rc.RULES)[0], rc.METHOD5_EXPERT, list(rc.RULES)[-1]))
+    # the rules' tiers pick the experts: 2.5 m/s everywhere runs the bent 2.5 m/s expert, 3.5 m/s
+    # everywhere the 3.5 m/s one
+    assert slow["falls"] == 1 and fast["falls"] == 0
+    # the method-5 rule has method 4's commands but keeps the 2.5 m/s expert
+    assert rc.RULES[rc.METHOD5_EXPERT] == rc.RULES[list(rc.RULES)[0]]
+    assert method5["falls"] == 1
 
 
 def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_path):
