@@ -166,6 +166,15 @@ def test_a_selector_is_refused_on_its_own_training_maps(random_checkpoints):
         evaluate.load_selector(path, "single", "unused", seeds=(1000,))
 
 
+def write_bent_expert(src, dst):
+    """Copy an untrained expert, its last layer changed to bend every joint far from its default
+    angle, so that a robot it drives falls."""
+    payload = ppo_expert.read_blob(src)
+    last = sorted(payload["params"]["actor"])[-1]
+    payload["params"]["actor"][last]["bias"] = np.full(12, 8.0, np.float32)
+    ppo_expert.write_blob(dst, payload)
+
+
 # -- scripts/rule_commands.py: terrain-type rules in place of the selector ------------------
 
 def _rule_commands():
@@ -190,10 +199,7 @@ def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
     # it drives falls over and every rule shows which expert drove its robot
     experts = tmp_path / "experts"
     shutil.copytree(random_checkpoints / "experts", experts)
-    payload = ppo_expert.read_blob(experts / "2.5" / "checkpoint.msgpack")
-    last = sorted(payload["params"]["actor"])[-1]
-    payload["params"]["actor"][last]["bias"] = np.full(12, 8.0, np.float32)
-    ppo_expert.write_blob(experts / "2.5" / "checkpoint.msgpack", payload)
+    write_bent_expert(experts / "2.5" / "checkpoint.msgpack", experts / "2.5" / "checkpoint.msgpack")
     out = rc.run(rc.Args(seeds=(1000,), routes=1, expert_dir=str(experts)))
     assert list(out) == list(rc.RULES)
     for r in out.values():
@@ -210,12 +216,8 @@ def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
 
 def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_path):
     """The own-terrain part of the speed-tracking report (`--track-speed`, `ppo_expert.py --eval`)."""
-    # an untrained expert that bends every joint far from its default angle, so that it falls
-    payload = ppo_expert.read_blob(random_checkpoints / "experts" / "3.5" / "checkpoint.msgpack")
-    last = sorted(payload["params"]["actor"])[-1]
-    payload["params"]["actor"][last]["bias"] = np.full(12, 8.0, np.float32)
     path = tmp_path / "3.5" / "checkpoint.msgpack"
-    ppo_expert.write_blob(path, payload)
+    write_bent_expert(random_checkpoints / "experts" / "3.5" / "checkpoint.msgpack", path)
     r = ppo_expert.evaluate_expert(path, episodes=12, layout="train")
     assert r["tier"] == 3.5 and r["layout"] == "train" and r["episodes"] == 12
     assert len(r["episodes_by_level"]) == len(r["falls_by_level"]) == 5
