@@ -476,8 +476,9 @@ class Go1Env:
         return jnp.where(jnp.abs(vx) < self.cfg.min_command, 0.0, vx)
 
     # -- reset --------------------------------------------------------------------------------
-    def sample_start(self, params: EnvParams, key) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """A random spawn tile (int [2]), heading (rad) and forward command (m/s) for an episode.
+    def sample_start(self, params: EnvParams, key) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """A random spawn tile (int [2]), heading (rad), forward command (m/s) and initial forward
+        trunk speed (m/s; `start_speed`) for an episode: the arguments of `reset_to`.
 
         Train layout: the level (tile[0]) is drawn from 0..max_init_level; other layouts: any tile."""
         k_tile, k_level, k_yaw, k_cmd = jax.random.split(key, 4)
@@ -492,31 +493,30 @@ class Go1Env:
             yaw = jax.random.uniform(k_yaw, minval=-jnp.pi, maxval=jnp.pi)
         else:
             yaw = jnp.zeros(())
-        return tile, yaw, self.sample_command(params, k_cmd)
+        return tile, yaw, self.sample_command(params, k_cmd), self.start_speed(key)
 
-    def sample_start_speed(self, k_start) -> jax.Array:
-        """The trunk's initial forward speed (m/s) of a fresh episode, 0 or a handover start, from the
-        key `sample_start` took: folded in, not split, so that the other draws stay those of a run
+    def start_speed(self, key) -> jax.Array:
+        """The trunk's initial forward speed (m/s) of a fresh episode, 0 or a handover start, from
+        `sample_start`'s key: folded in, not split, so that the other draws stay those of a run
         without handover starts."""
         if self.cfg.start_speed_max <= 0:
             return jnp.zeros(())
-        k_on, k_v = jax.random.split(jax.random.fold_in(k_start, 1))
+        k_on, k_v = jax.random.split(jax.random.fold_in(key, 1))
         v0 = jax.random.uniform(k_v, maxval=self.cfg.start_speed_max)
         return jnp.where(jax.random.uniform(k_on) < self.cfg.start_speed_fraction, v0, 0.0)
 
     def reset(self, params: EnvParams, key: jax.Array) -> State:
         """A fresh episode from `sample_start`."""
         key, k_start = jax.random.split(key)
-        return self.reset_to(params, key, *self.sample_start(params, k_start), v0=self.sample_start_speed(k_start))
+        return self.reset_to(params, key, *self.sample_start(params, k_start))
 
     def reset_at_level(self, params: EnvParams, key: jax.Array, level: jax.Array) -> State:
         """Train layout: a fresh episode like `reset`, on a terrain level of our choice (a [] int).
         A resume without the robots' states uses it to put each robot back at its saved level."""
         key, k_start = jax.random.split(key)
-        tile, yaw, vx = self.sample_start(params, k_start)
+        tile, yaw, vx, v0 = self.sample_start(params, k_start)
         level = jnp.clip(level, 0, self.tiles_shape[0] - 1)
-        v0 = self.sample_start_speed(k_start)
-        return self.reset_to(params, key, tile.at[0].set(level), yaw, vx, v0=v0)
+        return self.reset_to(params, key, tile.at[0].set(level), yaw, vx, v0)
 
     def reset_to(self, params: EnvParams, key, tile, yaw, vx, v0=0.0) -> State:
         """A fresh episode at a given tile (int [2]), heading (rad) and forward command (m/s), the
@@ -549,11 +549,10 @@ class Go1Env:
     def reset_where(self, params: EnvParams, state: State, mask: jax.Array) -> State:
         """Reset the episode if mask (a [] bool); the train layout's curriculum moves the level."""
         key, k_start, k_new, k_level = jax.random.split(state.key, 4)
-        tile, yaw, vx = self.sample_start(params, k_start)
+        tile, yaw, vx, v0 = self.sample_start(params, k_start)
         if self.cfg.terrain.layout == "train" and self.cfg.curriculum:
             tile = self._next_tile(state, tile[1], k_level)
-        v0 = self.sample_start_speed(k_start)
-        fresh = self.reset_to(params, k_new, tile, yaw, vx, v0=v0)
+        fresh = self.reset_to(params, k_new, tile, yaw, vx, v0)
         fresh = fresh.replace(metrics=state.metrics)  # keep this step's metrics for logging
         out = jax.tree.map(lambda a, b: jnp.where(mask, a, b), fresh, state)
         # the flags, reward and final observation describe the step that just ended

@@ -673,7 +673,7 @@ def own_terrain_start(env: go1_env.Go1Env, params, key) -> tuple[jax.Array, jax.
     command as in training, but facing along the level's row of tiles towards its far end
     (backwards for a negative command), so that 10 s of walking stay on that level and on the map.
     With training's random headings a fast robot leaves the map within 10 s on a quarter of them."""
-    tile, _, vx = env.sample_start(params, key)
+    tile, _, vx, _ = env.sample_start(params, key)
     row = params.tile_centers[tile[0]]  # [columns, 2]: the tiles of this level
     axis = (row[-1] - row[0]) / jnp.linalg.norm(row[-1] - row[0])
     near_start = jnp.dot(row[tile[1]] - row.mean(axis=0), axis) < 0
@@ -685,7 +685,7 @@ def first_column_start(env: go1_env.Go1Env, params, key) -> tuple[jax.Array, jax
     """A start on a random tile of the grid's first column, facing +x, as Table 4's routes start:
     35 m (10 s at 3.5 m/s) ahead stay on the map."""
     k_start, k_row = jax.random.split(key)
-    _, _, vx = env.sample_start(params, k_start)
+    _, _, vx, _ = env.sample_start(params, k_start)
     tile = jnp.stack([jnp.zeros((), jnp.int32), jax.random.randint(k_row, (), 0, env.tiles_shape[1])])
     return tile, jnp.zeros(()), vx
 
