@@ -111,7 +111,11 @@ class EnvConfig:
     it (ppo_expert.py from --speed), so it is not a command-line flag."""
     terrain: TerrainConfig = field(default_factory=lambda: TerrainConfig(layout="train"))
     """The map. terrain.layout 'train' builds the tier's training grid (terrain.tier is set to
-    `tier`); 'eval' the paper's 7x7 mixed grid; 'flat' a flat grid."""
+    `terrain_tier`, by default `tier`); 'eval' the paper's 7x7 mixed grid; 'flat' a flat grid."""
+    terrain_tier: Optional[float] = None
+    """Train layout: the tier whose Table 2 row builds the training ground; None = this expert's own
+    row, as in the paper. Our deviation for the 3.5 m/s expert, whose own row is nearly flat: 2.5
+    trains it on the 2.5 m/s row's ground, with its own commands and rewards (README item 7)."""
     contacts: Literal["legs", "legs_shins", "feet"] = "legs"
     """Geoms that touch the terrain: 'legs' = feet + knees + 4 trunk spheres (12 spheres);
     'legs_shins' adds a mid-calf sphere per leg (16); 'feet' = the 4 feet only (a fall is then seen
@@ -197,8 +201,14 @@ class EnvConfig:
         if self.start_speed_max < 0 or not 0.0 <= self.start_speed_fraction <= 1.0:
             raise EnvError(f"start_speed_max {self.start_speed_max} must be >= 0 and start_speed_fraction "
                            f"{self.start_speed_fraction} must lie in [0, 1]")
-        if self.terrain.layout == "train" and self.terrain.tier != self.tier:
-            object.__setattr__(self, "terrain", dataclasses.replace(self.terrain, tier=self.tier))
+        ground = self.tier
+        if self.terrain_tier is not None:
+            try:
+                ground = terrain_lib.tier_row(self.terrain_tier).speed
+            except terrain_lib.TerrainError as e:
+                raise EnvError(f"terrain_tier: {e}") from None
+        if self.terrain.layout == "train" and self.terrain.tier != ground:
+            object.__setattr__(self, "terrain", dataclasses.replace(self.terrain, tier=ground))
 
     @property
     def n_substeps(self) -> int:

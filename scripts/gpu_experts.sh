@@ -7,6 +7,8 @@
 # each tier's checkpoint, log, curve and console log are packed into $OUT/expert_<speed>.tar.
 # EXPERT_ARGS (optional) is appended to the four command lines, e.g. EXPERT_ARGS="--env.max-init-level 4"
 # for a resume from checkpoints written before they saved the robots' terrain levels.
+# ARGS_<tier> (optional, the tier's dot as an underscore: ARGS_3_5) is appended to that tier's command
+# line only, e.g. ARGS_3_5="--env.terrain-tier 2.5".
 # TIERS (optional, default "0.5 1.5 2.5 3.5") picks the tiers to train; the GPU's memory is split
 # evenly between them.
 # FRESH=1 (optional) starts a tier whose runs/ppo_<speed> holds no checkpoint from scratch instead of
@@ -18,15 +20,15 @@ export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=
        XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.88 / $n, 2))") \
        JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 for s in $tiers; do
-  d=runs/ppo_$s; resume="--resume $d/checkpoint.msgpack"; what=resume
+  d=runs/ppo_$s; resume="--resume $d/checkpoint.msgpack"; what=resume; v=ARGS_${s/./_}; mine="$extra ${!v:-}"
   if [ ! -f $d/checkpoint.msgpack ]; then
     mkdir -p $d
     if [ -n "${FRESH:-}" ]; then resume=""; what="train from scratch"
     else cp assets/experts/$s/{checkpoint.msgpack,log.csv,train.log} $d/; fi
   fi
-  echo "=== $(date -u +%FT%TZ) $what for ${secs} s on $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1), $envs robots: python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 $resume --out-dir $d $extra" >> $d/train.log
+  echo "=== $(date -u +%FT%TZ) $what for ${secs} s on $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1), $envs robots: python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 $resume --out-dir $d $mine" >> $d/train.log
   timeout -s TERM -k 90 $secs python3 ppo_expert.py --speed $s --num-envs $envs --total-timesteps 1000000000 \
-      $resume --out-dir $d $extra >> $d/train.log 2>&1 &
+      $resume --out-dir $d $mine >> $d/train.log 2>&1 &
 done
 wait
 printf '\n%-5s %6s %13s %9s %6s %11s %7s\n' tier iter env_steps SPS falls vx/cmd cmd_max

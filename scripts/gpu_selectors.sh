@@ -8,22 +8,29 @@
 # SELECTOR_ARGS="--env.terrain.eval-difficulty 1 1" for the full-difficulty maps of the shipped selectors.
 # SELECTORS (optional, default "four single") picks the selectors to train, e.g. SELECTORS=four when
 # only the experts other than the 2.5 m/s one changed.
+# The experts are copied into runs/experts from runs/ppo_<speed>, else from assets/experts/<speed>.
+# EXPERT_DIR (optional) names another folder, in which the tiers already there are kept and only the
+# missing ones are copied (e.g. an older 3.5 m/s expert beside the new 0.5 m/s one). TAG (optional) is appended to the
+# selectors' folders and tar names, so that two calls over different experts can run side by side.
 set -uo pipefail
 iters=${1:?usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES] [SECONDS]}
 envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}; extra=${SELECTOR_ARGS:-}
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
        XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
+experts=${EXPERT_DIR:-runs/experts}; tag=${TAG:-}
 for s in 0.5 1.5 2.5 3.5; do
+  [ -n "${EXPERT_DIR:-}" ] && [ -f $experts/$s/checkpoint.msgpack ] && continue
   src=runs/ppo_$s/checkpoint.msgpack; [ -f $src ] || src=assets/experts/$s/checkpoint.msgpack
-  mkdir -p runs/experts/$s && cp $src runs/experts/$s/
+  mkdir -p $experts/$s && cp $src $experts/$s/
 done
+sha256sum $experts/*/checkpoint.msgpack | cut -c1-12 | paste -sd' ' | sed "s|^|experts ($experts, 0.5 1.5 2.5 3.5): |"
 for m in ${SELECTORS:-four single}; do
-  timeout -s TERM -k 60 $secs python3 ddqn_speed.py --experts $m --expert-speed 2.5 --expert-dir runs/experts \
-      --num-envs $envs --iterations $iters --updates-per-iteration $updates --out-dir runs/sel_$m $extra > runs/sel_$m.log 2>&1 &
+  timeout -s TERM -k 60 $secs python3 ddqn_speed.py --experts $m --expert-speed 2.5 --expert-dir $experts \
+      --num-envs $envs --iterations $iters --updates-per-iteration $updates --out-dir runs/sel_$m$tag $extra > runs/sel_$m$tag.log 2>&1 &
 done
 wait
 for m in ${SELECTORS:-four single}; do
-  cp runs/sel_$m.log runs/sel_$m/train.log
-  [ -n "${OUT:-}" ] && tar -cf $OUT/selector_$m.tar -C runs/sel_$m checkpoint.msgpack log.csv curve.png choices.md choices.png train.log
-  tail -3 runs/sel_$m.log
+  cp runs/sel_$m$tag.log runs/sel_$m$tag/train.log
+  [ -n "${OUT:-}" ] && tar -cf $OUT/selector_$m$tag.tar -C runs/sel_$m$tag checkpoint.msgpack log.csv curve.png choices.md choices.png train.log
+  tail -3 runs/sel_$m$tag.log
 done

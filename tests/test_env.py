@@ -494,6 +494,20 @@ def test_env_config_rejects_bad_values():
     with pytest.raises(EnvError):
         go1_env.EnvConfig(command_range=(1.0, -1.0))
     assert go1_env.EnvConfig(tier=0.5).terrain.tier == 0.5  # the train map follows the tier
+    with pytest.raises(EnvError, match="terrain_tier"):
+        go1_env.EnvConfig(tier=3.5, terrain_tier=2.0)
+
+
+def test_terrain_tier_builds_another_rows_ground_only():
+    """terrain_tier swaps the training ground for another tier's Table 2 row and nothing else: the
+    command range and rewards stay the expert's own, and the eval layout ignores it."""
+    fast, own = go1_env.EnvConfig(tier=3.5, terrain_tier=2.5), go1_env.EnvConfig(tier=2.5)
+    assert fast.terrain == own.terrain
+    np.testing.assert_array_equal(T.make_terrain(fast.terrain).heights, T.make_terrain(own.terrain).heights)
+    assert fast.commands == T.TABLE2[3.5].command_range and fast.reward_scales == go1_env.TIER_REWARDS[3.5]
+    assert go1_env.EnvConfig(tier=3.5).terrain.tier == 3.5
+    evaluation = go1_env.EnvConfig(tier=3.5, terrain_tier=2.5, terrain=T.TerrainConfig(layout="eval"))
+    assert evaluation.terrain == T.TerrainConfig(layout="eval")
 
 
 def test_make_params_rejects_other_layout(eval_env, train_env):
