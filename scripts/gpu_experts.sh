@@ -11,13 +11,15 @@
 # line only, e.g. ARGS_3_5="--env.terrain-tier 2.5".
 # TIERS (optional, default "0.5 1.5 2.5 3.5") picks the tiers to train; the GPU's memory is split
 # evenly between them.
+# MEM_FRACTION (optional) overrides each tier's share of the GPU's memory (default 0.88 / tiers), e.g.
+# 0.45 to train beside scripts/gpu_selectors.sh.
 # FRESH=1 (optional) starts a tier whose runs/ppo_<speed> holds no checkpoint from scratch instead of
 # from assets/experts/<speed>; a later call resumes it from runs/ppo_<speed> as usual.
 set -uo pipefail
 secs=${1:?usage: scripts/gpu_experts.sh SECONDS [NUM_ENVS]}; envs=${2:-4096}; extra=${EXPERT_ARGS:-}
 tiers=${TIERS:-0.5 1.5 2.5 3.5}; n=$(echo $tiers | wc -w)
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
-       XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.88 / $n, 2))") \
+       XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.88 / $n, 2))")} \
        JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 for s in $tiers; do
   d=runs/ppo_$s; resume="--resume $d/checkpoint.msgpack"; what=resume; v=ARGS_${s/./_}; mine="$extra ${!v:-}"
