@@ -940,9 +940,9 @@ def train(args: Args) -> Path:
             last_ckpt = time.time()
     if main_process:
         plot_curve(csv_path, out / "curve.png", f"PPO expert {args.speed} m/s: mean episodic return")
-    total = wall_before + time.time() - t0
-    log(f"done: {env_steps:,} env steps in {total:.0f} s wall ({compile_s:.0f} s first chunk), "
-          f"checkpoint {ckpt_path}")
+    this_run = time.time() - t0
+    log(f"done: {env_steps:,} env steps in {wall_before + this_run:.0f} s wall over all its runs (this one: "
+        f"{this_run:.0f} s, {compile_s:.0f} s of it the first chunk), checkpoint {ckpt_path}")
     return ckpt_path
 
 
