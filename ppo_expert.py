@@ -695,7 +695,8 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise).
 
     layout 'flat': speed tracking at `command` (default the tier speed) from the first column of
-    tiles, facing +x (`first_column_start`); 'train': the tier's own training terrain at a random
+    tiles, facing +x (`first_column_start`); 'train': the expert's own training terrain (its tier's
+    Table 2 row, or the row of --env.terrain-tier if it trained with one) at a random
     level and the tier's random commands (or `command`), each robot walking along its level
     (`own_terrain_start`). start_speed > 0: a handover, the trunk already moving forward at that
     speed (m/s) at the start, as when the selector hands a running robot to this expert.
@@ -704,12 +705,7 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     training; both starts leave room for 10 s), and (train layout) the episodes and falls on each
     terrain level."""
     policy = load_policy(path)
-    cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
-                       "noise_level": 0.0, "auto_reset": False, "random_heading": False,
-                       "terrain": TerrainConfig(layout=layout, tier=policy.tier, seed=seed),
-                       "curriculum": False, "command_curriculum": False})
-    if layout == "train":
-        cfg = dataclasses.replace(cfg, max_init_level=cfg.terrain.train_levels - 1)
+    cfg = report_env_config(policy, layout, seed)
     env, env_params = go1_env.make_env(cfg)
     vx = policy.tier if command is None else env.check_command(command)
 
@@ -752,6 +748,7 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
            "mean_speed": float(speed.mean()), "std_speed": float(speed.std()),
            "fall_rate": float(1.0 - alive.mean()), "left_map_rate": float(left_map.mean())}
     if layout == "train":  # no curriculum and no auto-reset here: each robot stays on its level
+        out["terrain_row"] = float(cfg.terrain.tier)  # the Table 2 row it trained on (--env.terrain-tier)
         levels = range(cfg.terrain.train_levels)
         out["episodes_by_level"] = [int((level == i).sum()) for i in levels]
         out["falls_by_level"] = [int(((level == i) & ~alive).sum()) for i in levels]
@@ -770,6 +767,18 @@ def expert_report(path, episodes: int = 256) -> dict:
     return {"flat": flat, "train": evaluate_expert(path, episodes, layout="train"),
             "handover": evaluate_expert(path, episodes, layout="train", command=flat["tier"],
                                         start_speed=HANDOVER_SPEED)}
+
+
+def report_env_config(policy: Policy, layout: str, seed: int) -> EnvConfig:
+    """The env of `evaluate_expert`: the expert's own training settings (its terrain_tier too), on
+    `layout`, without noise, resets or curricula, every level open."""
+    cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
+                       "noise_level": 0.0, "auto_reset": False, "random_heading": False,
+                       "terrain": TerrainConfig(layout=layout, tier=policy.tier, seed=seed),
+                       "curriculum": False, "command_curriculum": False})
+    if layout == "train":
+        cfg = dataclasses.replace(cfg, max_init_level=cfg.terrain.train_levels - 1)
+    return cfg
 
 
 def _env_config_kwargs(saved: dict) -> dict:
@@ -953,7 +962,7 @@ def main(args: Args) -> None:
         print(f"expert {flat['tier']} m/s, {args.eval_episodes} episodes of 10 s, deterministic policy")
         print(f"  flat ground, command {flat['command']:.2f} m/s: mean forward speed "
               f"{flat['mean_speed']:.3f} +- {flat['std_speed']:.3f} m/s, falls {flat['fall_rate']:.3f}")
-        print(f"  own training terrain (all levels): falls {rough['fall_rate']:.3f}, "
+        print(f"  own training terrain (Table 2's {rough['terrain_row']} m/s row, all levels): falls {rough['fall_rate']:.3f}, "
               f"mean speed {rough['mean_speed']:.3f} m/s at mean command {rough['command']:.2f}")
         print("  falls by terrain level: " + ", ".join(
             f"{i}: {f}/{n}" for i, (f, n) in enumerate(zip(rough["falls_by_level"], rough["episodes_by_level"]))))

@@ -14,6 +14,7 @@ import ddqn_speed
 import evaluate
 import go1_env
 import ppo_expert
+import terrain as T
 from terrain import TIERS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -226,6 +227,23 @@ def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_pa
     assert all(0 <= f <= n for f, n in zip(r["falls_by_level"], r["episodes_by_level"]))
     assert sum(r["falls_by_level"]) == round(r["fall_rate"] * 12)
     assert r["fall_rate"] > 0  # this expert falls: the counts are not trivially zero
+    assert r["terrain_row"] == 3.5
+
+
+def test_expert_report_uses_the_ground_the_expert_trained_on(random_checkpoints, tmp_path):
+    """An expert trained with --env.terrain-tier is reported on that row's ground, with its own
+    commands; one without, on its tier's row."""
+    src = random_checkpoints / "experts" / "3.5" / "checkpoint.msgpack"
+    payload = ppo_expert.read_blob(src)
+    args = json.loads(payload["args"])
+    args["env"]["terrain_tier"] = 2.5
+    payload["args"] = json.dumps(args)
+    ppo_expert.write_blob(tmp_path / "checkpoint.msgpack", payload)
+    moved = ppo_expert.report_env_config(ppo_expert.load_policy(tmp_path / "checkpoint.msgpack"), "train", 0)
+    own = ppo_expert.report_env_config(ppo_expert.load_policy(src), "train", 0)
+    assert moved.terrain.tier == 2.5 and own.terrain.tier == 3.5
+    assert moved.commands == own.commands == T.TABLE2[3.5].command_range
+    assert ppo_expert.report_env_config(ppo_expert.load_policy(tmp_path / "checkpoint.msgpack"), "flat", 0).terrain.layout == "flat"
 
 
 def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
