@@ -774,7 +774,7 @@ def report_env_config(policy: Policy, layout: str, seed: int) -> EnvConfig:
     `layout`, without noise, resets or curricula, every level open."""
     cfg = EnvConfig(**{**_env_config_kwargs(policy.env_config), "tier": policy.tier,
                        "noise_level": 0.0, "auto_reset": False, "random_heading": False,
-                       "terrain": TerrainConfig(layout=layout, tier=policy.tier, seed=seed),
+                       "terrain": TerrainConfig(layout=layout, seed=seed),  # EnvConfig sets the train row
                        "curriculum": False, "command_curriculum": False})
     if layout == "train":
         cfg = dataclasses.replace(cfg, max_init_level=cfg.terrain.train_levels - 1)

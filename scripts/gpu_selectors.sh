@@ -17,9 +17,9 @@ iters=${1:?usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES] [SECO
 envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}; extra=${SELECTOR_ARGS:-}
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
        XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
-experts=${EXPERT_DIR:-runs/experts}; tag=${TAG:-}
+experts=${EXPERT_DIR:-runs/experts}; keep=${EXPERT_DIR:+1}; tag=${TAG:-}
 for s in 0.5 1.5 2.5 3.5; do
-  [ -n "${EXPERT_DIR:-}" ] && [ -f $experts/$s/checkpoint.msgpack ] && continue
+  [ -n "$keep" ] && [ -f $experts/$s/checkpoint.msgpack ] && continue
   src=runs/ppo_$s/checkpoint.msgpack; [ -f $src ] || src=assets/experts/$s/checkpoint.msgpack
   mkdir -p $experts/$s && cp $src $experts/$s/
 done

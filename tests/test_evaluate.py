@@ -239,11 +239,12 @@ def test_expert_report_uses_the_ground_the_expert_trained_on(random_checkpoints,
     args["env"]["terrain_tier"] = 2.5
     payload["args"] = json.dumps(args)
     ppo_expert.write_blob(tmp_path / "checkpoint.msgpack", payload)
-    moved = ppo_expert.report_env_config(ppo_expert.load_policy(tmp_path / "checkpoint.msgpack"), "train", 0)
+    policy = ppo_expert.load_policy(tmp_path / "checkpoint.msgpack")
+    moved = ppo_expert.report_env_config(policy, "train", 0)
     own = ppo_expert.report_env_config(ppo_expert.load_policy(src), "train", 0)
     assert moved.terrain.tier == 2.5 and own.terrain.tier == 3.5
     assert moved.commands == own.commands == T.TABLE2[3.5].command_range
-    assert ppo_expert.report_env_config(ppo_expert.load_policy(tmp_path / "checkpoint.msgpack"), "flat", 0).terrain.layout == "flat"
+    assert ppo_expert.report_env_config(policy, "flat", 0).terrain.layout == "flat"
 
 
 def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
