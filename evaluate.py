@@ -579,16 +579,18 @@ def speed_report(args: Args, out: Path) -> None:
               f"falls on its terrain {rough['fall_rate']:.1%}, after a handover at {ppo_expert.HANDOVER_SPEED} m/s "
               f"{handover['fall_rate']:.1%}", flush=True)
     lines = [f"Speed tracking of the experts: {args.track_episodes} episodes of 10 s each, deterministic policy.", "",
-             "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: falls | "
+             "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: Table 2 row (m/s) | "
+             "Own terrain: falls | "
              "falls / episodes on level " + " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"]))) +
              f" | Own terrain, handover (starts at {ppo_expert.HANDOVER_SPEED} m/s, commanded the tier speed): falls |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|"]
     for s, flat, rough, handover in rows:
         ok = abs(flat["mean_speed"] - s) <= 0.1 * s if s < 3.5 else flat["mean_speed"] >= 3.0
         by_level = " / ".join(f"{f}/{n}" for f, n in zip(rough["falls_by_level"], rough["episodes_by_level"]))
         lines.append(f"| {s} | {s} | {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} | {'yes' if ok else 'no'} | "
-                     f"{rough['fall_rate']:.1%} | {by_level} | {handover['fall_rate']:.1%} |")
-    lines += ["", "Own terrain: the tier's training map, every level, the tier's random commands, from rest. "
+                     f"{rough['terrain_row']:g} | {rough['fall_rate']:.1%} | {by_level} | {handover['fall_rate']:.1%} |")
+    lines += ["", "Own terrain: the tier's training map, every level, the tier's random commands, from rest; its "
+              "ground is the Table 2 row the expert last trained on (its own tier's, unless --env.terrain-tier). "
               f"Handover: the same starts, but the trunk already moving forward at {ppo_expert.HANDOVER_SPEED} m/s and the "
               "command the tier's speed, as when method 6's selector slows a running robot down."]
     (out / "speed_tracking.md").write_text("\n".join(lines) + "\n")
