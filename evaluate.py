@@ -316,13 +316,17 @@ def _difficulty_text(difficulty) -> str:
     return f", every tile at difficulty {lo:g}" if lo == hi else f", tile difficulty uniform in [{lo:g}, {hi:g}]"
 
 
+def md_head(*cells: str) -> list[str]:
+    """A markdown table's header line and its separator, one '---' per cell."""
+    return ["| " + " | ".join(cells) + " |", "|" + "---|" * len(cells)]
+
+
 def write_table(results: dict, out: Path, meta: dict) -> str:
     lines = [f"Table 4: distance walked forward in 10 s, mean +- std over {meta['maps']} evaluation maps "
              f"(seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), {meta['routes_per_map']} routes per map, "
              f"observation noise {meta['noise_level']:g} x training noise" + _difficulty_text(meta["difficulty"]) + ".",
-             "",
-             "| Method | Control method | Paper (m) | Ours (m) | Ours - paper (m) | Falls | Mean command (m/s) |",
-             "|---|---|---|---|---|---|---|"]
+             "", *md_head("Method", "Control method", "Paper (m)", "Ours (m)", "Ours - paper (m)", "Falls",
+                          "Mean command (m/s)")]
     for m, r in results.items():
         lines.append(f"| {m} | {r['description']} | {r['paper_m']:.1f} | {r['mean_m']:.1f} +- {r['std_over_maps_m']:.1f} | "
                      f"{r['mean_m'] - r['paper_m']:+.1f} | {r['falls']} / {r['routes']} | {r['mean_command_mps']:.2f} |")
@@ -338,7 +342,7 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
     (out / "table4.json").write_text(json.dumps({"meta": meta, "methods": results}, indent=1))
 
     breakdown = ["Distance walked on each terrain type per route (m) and falls that happened on it.", "",
-                 "| Method | " + " | ".join(TERRAIN_TYPES) + " |", "|---|" + "---|" * len(TERRAIN_TYPES)]
+                 *md_head("Method", *TERRAIN_TYPES)]
     for m, r in results.items():
         cells = [f"{r['per_type'][t]['distance_per_route']:.1f} m, {r['per_type'][t]['falls']} falls"
                  for t in TERRAIN_TYPES]
@@ -578,12 +582,11 @@ def speed_report(args: Args, out: Path) -> None:
         print(f"  expert {s}: flat {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} m/s at {s} m/s, "
               f"falls on its terrain {rough['fall_rate']:.1%}, after a handover at {ppo_expert.HANDOVER_SPEED} m/s "
               f"{handover['fall_rate']:.1%}", flush=True)
+    levels = " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"])))
     lines = [f"Speed tracking of the experts: {args.track_episodes} episodes of 10 s each, deterministic policy.", "",
-             "| Expert | Flat: commanded (m/s) | Flat: mean forward speed (m/s) | within 10%? | Own terrain: Table 2 row (m/s) | "
-             "Own terrain: falls | "
-             "falls / episodes on level " + " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"]))) +
-             f" | Own terrain, handover (starts at {ppo_expert.HANDOVER_SPEED} m/s, commanded the tier speed): falls |",
-             "|---|---|---|---|---|---|---|---|"]
+             *md_head("Expert", "Flat: commanded (m/s)", "Flat: mean forward speed (m/s)", "within 10%?",
+                      "Own terrain: Table 2 row (m/s)", "Own terrain: falls", f"falls / episodes on level {levels}",
+                      f"Own terrain, handover (starts at {ppo_expert.HANDOVER_SPEED} m/s, commanded the tier speed): falls")]
     for s, flat, rough, handover in rows:
         ok = abs(flat["mean_speed"] - s) <= 0.1 * s if s < 3.5 else flat["mean_speed"] >= 3.0
         by_level = " / ".join(f"{f}/{n}" for f, n in zip(rough["falls_by_level"], rough["episodes_by_level"]))

@@ -127,8 +127,8 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     table = (out / "table4.md").read_text()
     for m, paper in ((1, "4.8"), (4, "20.5"), (5, "24.2"), (6, "25.5")):
         assert any(line.startswith(f"| {m} |") and f"| {paper} |" in line for line in table.splitlines())
-    for name in ("table4.md", "breakdown.md"):  # every row of a markdown table has the header's cells
-        rows = [line for line in (out / name).read_text().splitlines() if line.startswith("|")]
+    for name, text in (("table4.md", table), ("breakdown.md", (out / "breakdown.md").read_text())):
+        rows = [line for line in text.splitlines() if line.startswith("|")]  # each row has the header's cells
         assert len(rows) >= 6 and {line.count("|") for line in rows} == {rows[0].count("|")}, name
     data = json.loads((out / "table4.json").read_text())
     assert data["meta"]["seeds"] == [1000, 1001]
@@ -310,9 +310,9 @@ def test_speed_report_judges_each_target(monkeypatch, tmp_path):
 
     monkeypatch.setattr(ppo_expert, "evaluate_expert", fake)
     evaluate.speed_report(evaluate.Args(expert_dir=str(tmp_path), track_episodes=4), tmp_path)
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
-            for line in (tmp_path / "speed_tracking.md").read_text().splitlines() if line.startswith("| ") and "Expert" not in line}
     table = [line for line in (tmp_path / "speed_tracking.md").read_text().splitlines() if line.startswith("|")]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
+            for line in table if line.startswith("| ") and "Expert" not in line}
     assert len(table) == 6 and {line.count("|") for line in table} == {table[0].count("|")}
     assert [rows[t][3] for t in ("0.5", "1.5", "2.5", "3.5")] == ["no", "yes", "no", "yes"]
     assert rows["3.5"][4] == "2.5" and rows["1.5"][4] == "1.5"
