@@ -240,11 +240,12 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
 # Tables and figures
 # ----------------------------------------------------------------------------------------------
 
-def eval_maps(cfg: go1_env.EnvConfig, seeds, extra_terrains=()) -> tuple[go1_env.Go1Env, go1_env.EnvParams]:
-    """The env and the stacked params of the evaluation maps of `seeds`, then of `extra_terrains`."""
-    env, first = go1_env.make_env(cfg, seed=seeds[0])
-    terrains = [terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s)) for s in seeds[1:]]
-    return env, ddqn_speed.stack_params([first] + [env.make_params(t) for t in [*terrains, *extra_terrains]])
+def eval_maps(cfg: go1_env.EnvConfig, seeds, extra_terrains=()) -> tuple[go1_env.Go1Env, go1_env.EnvParams, list]:
+    """The env and the stacked params of the evaluation maps of `seeds`, then of `extra_terrains`,
+    and the evaluation maps' Terrain objects (host side: their tiles' types, rows and difficulties)."""
+    terrains = [terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, seed=s)) for s in seeds]
+    env = go1_env.Go1Env(cfg, terrains[0])
+    return env, ddqn_speed.stack_params([env.make_params(t) for t in [*terrains, *extra_terrains]]), terrains
 
 
 def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hidden: dict, chunks: int,
@@ -276,6 +277,29 @@ def route_distance(start_x, x, alive) -> np.ndarray:
     return np.take_along_axis(x, stop[None], axis=0)[0] - start_x
 
 
+def tile_index(terrain: terrain_lib.Terrain, xy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tile (i, j) under points xy [..., 2] of a map, each [...], clipped to the grid, and whether
+    the point lies on the tile grid (not on the border)."""
+    tx, ty = terrain.tile_types.shape
+    i, j = np.moveaxis(np.floor(np.asarray(xy) / terrain.tile_size).astype(int), -1, 0)
+    inside = (i >= 0) & (i < tx) & (j >= 0) & (j < ty)
+    return np.clip(i, 0, tx - 1), np.clip(j, 0, ty - 1), inside
+
+
+def fall_tiles(terrains, xy, alive, fell) -> tuple[np.ndarray, np.ndarray]:
+    """Type and Table 2 row (tier index) of the tile each robot fell on, [maps, R] each; -1 where it
+    did not fall or fell off the tile grid. xy [T, maps, R, 2] and alive [T, maps, R] after each
+    step (as in route_distance), fell [maps, R]."""
+    step = np.argmin(alive, axis=0)
+    where = np.take_along_axis(xy, step[None, ..., None], axis=0)[0]  # [maps, R, 2]
+    kind, row = np.full(fell.shape, -1), np.full(fell.shape, -1)
+    for k, t in enumerate(terrains):
+        i, j, inside = tile_index(t, where[k])
+        kind[k] = np.where(fell[k] & inside, t.tile_types[i, j], -1)
+        row[k] = np.where(fell[k] & inside, t.tile_tiers[i, j], -1)
+    return kind, row
+
+
 def command_use(command, alive) -> tuple[np.ndarray, np.ndarray]:
     """Mean commanded speed of each robot over the steps it walked, [...], and the share of those
     steps at each tier speed, [..., 4]. command, alive [T, ...]: the command of step t, and whether
@@ -287,9 +311,36 @@ def command_use(command, alive) -> tuple[np.ndarray, np.ndarray]:
     return mean, share
 
 
-def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive) -> dict:
+def tiles_entered(terrains, xy, alive) -> np.ndarray:
+    """[maps, R, types, tiers]: how many distinct tiles of each type and Table 2 row each robot
+    stood on before its episode ended (the step of a fall included). xy [T, maps, R, 2] and alive
+    [T, maps, R] after each step, as in fall_tiles."""
+    walked = np.concatenate([np.ones_like(alive[:1]), alive[:-1]], axis=0)  # the robot took step t
+    _, n_maps, n_robots = alive.shape
+    out = np.zeros((n_maps, n_robots, len(TERRAIN_TYPES), len(TIERS)), np.int32)
+    for k, t in enumerate(terrains):
+        i, j, inside = tile_index(t, xy[:, k])  # [T, R] each
+        on = walked[:, k] & inside
+        for r in range(n_robots):
+            for a, b in set(zip(i[on[:, r], r].tolist(), j[on[:, r], r].tolist())):
+                out[k, r, t.tile_types[a, b], t.tile_tiers[a, b]] += 1
+    return out
+
+
+def falls_by_tile(kind, row, entered) -> dict:
+    """{"<type>, <speed> m/s row": {"falls", "entered"}} for every tile class the robots entered:
+    falls on such tiles (fall_tiles' kind, row) and tiles of it entered (tiles_entered's counts)."""
+    totals = entered.reshape(-1, len(TERRAIN_TYPES), len(TIERS)).sum(axis=0)
+    out = {}
+    for k, r in zip(*np.nonzero(totals)):
+        out[f"{TERRAIN_TYPES[k]}, {TIERS[r]} m/s row"] = {"falls": int(((kind == k) & (row == r)).sum()),
+                                                          "entered": int(totals[k, r])}
+    return dict(sorted(out.items()))
+
+
+def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive, fall_tile) -> dict:
     """Per-method statistics; dist etc. are [maps, R] and command, alive [T, maps, R], for the
-    evaluation maps only."""
+    evaluation maps only; fall_tile = (*fall_tiles(...), tiles_entered(...))."""
     out = {}
     mean_cmd, share = command_use(command, alive)
     for m in sorted(set(plan.method.tolist())):
@@ -305,6 +356,7 @@ def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive) -> dic
             "mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
             "std_over_routes_m": float(routes.std()), "routes": int(routes.size),
             "falls": int(fell[:, cols].sum()), "per_map_m": per_map.tolist(), "per_type": types,
+            "falls_by_tile": falls_by_tile(*(f[:, cols] for f in fall_tile)),
             "mean_command_mps": float(mean_cmd[:, cols].mean()),
             "command_share": {str(t): float(v) for t, v in zip(TIERS, share[:, cols].mean(axis=(0, 1)))},
         }
@@ -347,8 +399,20 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
         cells = [f"{r['per_type'][t]['distance_per_route']:.1f} m, {r['per_type'][t]['falls']} falls"
                  for t in TERRAIN_TYPES]
         breakdown.append(f"| {m} | " + " | ".join(cells) + " |")
-    (out / "breakdown.md").write_text("\n".join(breakdown) + "\n\n'flat' is the border and the flat parts "
-                                      "of no tile type: routes that run past the grid's last column.\n")
+    breakdown += ["", "'flat' is the border and the flat parts of no tile type: routes that run past the grid's "
+                  "last column.", "", "Falls by the tile they happened on, its type and the Table 2 row its "
+                  "parameters were drawn from (the 0.5 m/s tier's row is the hardest ground): falls / tiles of "
+                  "that class the method's robots entered. Classes no method fell on are left out.", ""]
+    kinds = sorted({k for r in results.values() for k, v in r["falls_by_tile"].items() if v["falls"]})
+    if kinds:
+        breakdown += md_head("Method", *kinds, "All falls")
+        for m, r in results.items():
+            cells = [r["falls_by_tile"].get(k, {"falls": 0, "entered": 0}) for k in kinds]
+            breakdown.append(f"| {m} | " + " | ".join(f"{c['falls']} / {c['entered']}" for c in cells) +
+                             f" | {r['falls']} |")
+    else:
+        breakdown.append("No method fell.")
+    (out / "breakdown.md").write_text("\n".join(breakdown) + "\n")
     return text
 
 
@@ -542,7 +606,7 @@ def evaluate(args: Args) -> dict:
     if args.figures:
         flat = terrain_lib.make_terrain(dataclasses.replace(cfg.terrain, layout="flat"))
         step_terrain = terrain_lib.add_step_obstacle(flat, step_x, depth, args.step_height)
-    env, params = eval_maps(cfg, args.seeds, [step_terrain] if args.figures else [])
+    env, params, terrains = eval_maps(cfg, args.seeds, [step_terrain] if args.figures else [])
     plan = make_plan(args.methods, args.episodes)
     print(f"Table 4: methods {list(args.methods)} x {len(args.seeds)} maps x {args.episodes} routes = "
           f"{plan.route.size * len(args.seeds)} robots{' + the Figure 5 step map' if args.figures else ''}, "
@@ -552,8 +616,10 @@ def evaluate(args: Args) -> dict:
     state, alive, fell, fall_type, by_type = carry
     dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     ne = len(args.seeds)
+    xy, walking = trace["qpos"][:, :ne, :, :2], trace["alive"][:, :ne]
+    tiles = (*fall_tiles(terrains, xy, walking, fell[:ne]), tiles_entered(terrains, xy, walking))
     results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne],
-                        trace["command"][:, :ne], trace["alive"][:, :ne])
+                        trace["command"][:, :ne], trace["alive"][:, :ne], tiles)
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),
             "noise_level": args.noise_level, "difficulty": list(args.difficulty),
             "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,

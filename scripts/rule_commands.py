@@ -1,7 +1,10 @@
 """Diagnostic: how far would the four experts walk if the speed command came from a rule that
 knows the terrain type, instead of from the DDQN selector?
 
-Each rule maps a terrain type to a tier. Every 0.4 s (the selector's decision interval) a robot
+Each rule maps a terrain type to a tier; the column HARD ("stepping, 0.5 m/s row") is a stepping-stone
+tile whose parameters came from the 0.5 m/s tier's Table 2 row (the smallest stones and widest, deepest
+gaps), where evaluate.py's breakdown finds most of the falls; a rule that names no tier for it uses
+its stepping-stone tier there. Every 0.4 s (the selector's decision interval) a robot
 looks up the tile type under it and `--ahead` metres in front of it and takes the slower of the two
 tiers; the matching expert drives it, as in method 6 (one rule keeps the 2.5 m/s expert at every
 command instead, as method 5 does). The rules see the map's tile types, which the
@@ -34,16 +37,19 @@ from ppo_expert import CheckpointError
 from terrain import TerrainError
 
 TIERS = evaluate.TIERS
-TYPES = list(evaluate.TERRAIN_TYPES)
+HARD = "stepping, 0.5 m/s row"
+TYPES = list(evaluate.TERRAIN_TYPES) + [HARD]
 FAST = {name: 3 for name in TYPES}  # tier index 3 = 3.5 m/s everywhere
 METHOD5_EXPERT = "the 2.5 m/s expert commanded 3.5 m/s everywhere (method 5's expert, no selector)"
 RULES = {
     "3.5 m/s everywhere (method 4's commands)": FAST,
     METHOD5_EXPERT: FAST,
-    "2.5 m/s on stepping stones": {**FAST, "stepping": 2},
-    "1.5 m/s on stepping stones": {**FAST, "stepping": 1},
-    "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)": {**FAST, "stepping": 0},
-    "2.5 m/s on stepping stones and pyramids": {**FAST, "stepping": 2, "concave": 2, "convex": 2},
+    "2.5 m/s on stepping stones": {**FAST, "stepping": 2, HARD: 2},
+    "1.5 m/s on stepping stones": {**FAST, "stepping": 1, HARD: 1},
+    "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)": {**FAST, "stepping": 0, HARD: 0},
+    "1.5 m/s on the 0.5 m/s row's stepping stones only": {**FAST, HARD: 1},
+    "0.5 m/s on the 0.5 m/s row's stepping stones only": {**FAST, HARD: 0},
+    "2.5 m/s on stepping stones and pyramids": {**FAST, "stepping": 2, HARD: 2, "concave": 2, "convex": 2},
     "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in TYPES},
 }
 # rules whose robots keep one expert whatever the command, as method 5 does; the others run the
@@ -75,9 +81,27 @@ class Args:
             raise EnvError(f"evaluation seeds must be >= {min(terrain_lib.EVAL_SEEDS)} (lower seeds are training maps)")
 
 
+def rule_columns(env, terrains):
+    """column_under(params, xy [maps, R, 2]) -> [maps, R]: the column of a rule table (TYPES) for
+    the tile under each point of map k = terrains[k]: its type, or HARD for stepping stones of the
+    0.5 m/s row; the border counts as flat."""
+    type_under = ddqn_speed.over_maps(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
+    tile_rows = jnp.asarray(np.stack([t.tile_tiers for t in terrains]))  # [maps, tx, ty] tier index
+    tx, ty = env.tiles_shape
+
+    def column_under(params, xy):
+        kind = type_under(params, xy)
+        ij = jnp.floor(xy / env.cfg.terrain.tile_size).astype(jnp.int32)
+        row = tile_rows[jnp.arange(xy.shape[0])[:, None], jnp.clip(ij[..., 0], 0, tx - 1),
+                        jnp.clip(ij[..., 1], 0, ty - 1)]
+        return jnp.where((kind == terrain_lib.STEPPING) & (row == TIERS.index(0.5)), TYPES.index(HARD), kind)
+
+    return column_under
+
+
 def run(args: Args) -> dict:
     experts, actor_hidden, _ = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    env, params = evaluate.eval_maps(evaluate.eval_env_config(args.noise_level), args.seeds)
+    env, params, terrains = evaluate.eval_maps(evaluate.eval_env_config(args.noise_level), args.seeds)
     # one robot per (rule, route); no fixed command and no selector: the rule's tier sets the
     # command and so the expert, as in method 6, except for the ONE_EXPERT rules
     rule = np.repeat(np.arange(len(RULES)), args.routes)
@@ -85,11 +109,11 @@ def run(args: Args) -> dict:
     plan = evaluate.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)),
                          fixed=np.full(rule.size, -1), selector=np.zeros_like(rule), expert=expert)
     table = jnp.asarray([[r[name] for name in TYPES] for r in RULES.values()])  # [rules, types]
-    type_under = ddqn_speed.over_maps(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
+    column_under = rule_columns(env, terrains)
 
     def command_rule(params, state):
         xy = state.data.qpos[..., :2]
-        here, ahead = type_under(params, xy), type_under(params, xy + jnp.array([args.ahead, 0.0]))
+        here, ahead = column_under(params, xy), column_under(params, xy + jnp.array([args.ahead, 0.0]))
         return jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
 
     print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes, {jax.devices()[0].platform}", flush=True)

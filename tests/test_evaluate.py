@@ -44,6 +44,33 @@ def test_distance_stops_where_the_robot_fell():
     np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [0.05 * 200], atol=1e-9)
 
 
+def test_falls_are_placed_on_the_tile_they_happened_on():
+    t = T.make_terrain(T.TerrainConfig(layout="eval", seed=1000))
+    size = t.tile_size
+    # three robots, three steps: one falls on tile (2, 4) at its second step and slides on to tile (3, 4),
+    # one walks on without falling, one falls beyond the grid's last column (on the border)
+    xy = np.array([[[2.5 * size, 4.5 * size], [1.0, 1.0], [7.2 * size, 0.5 * size]],
+                   [[2.6 * size, 4.5 * size], [1.5, 1.0], [7.4 * size, 0.5 * size]],
+                   [[3.5 * size, 4.5 * size], [2.0, 1.0], [7.6 * size, 0.5 * size]]])[:, None]
+    alive = np.array([[True, True, True], [False, True, False], [False, True, False]])[:, None]
+    fell = np.array([[True, False, True]])
+    kind, row = evaluate.fall_tiles([t], xy, alive, fell)
+    assert kind.tolist() == [[int(t.tile_types[2, 4]), -1, -1]]
+    assert row.tolist() == [[int(t.tile_tiers[2, 4]), -1, -1]]
+    # the first robot stood on tile (2, 4) up to its fall (not on (3, 4), where it slid after), the
+    # second on tile (0, 0), the third on no tile
+    entered = evaluate.tiles_entered([t], xy, alive)
+    assert entered.shape == (1, 3, len(T.TERRAIN_TYPES), len(TIERS)) and entered.sum() == 2
+    assert entered[0, 0, t.tile_types[2, 4], t.tile_tiers[2, 4]] == 1
+    assert entered[0, 1, t.tile_types[0, 0], t.tile_tiers[0, 0]] == 1 and entered[0, 2].sum() == 0
+    name = lambda i, j: f"{T.TERRAIN_TYPES[t.tile_types[i, j]]}, {TIERS[t.tile_tiers[i, j]]} m/s row"
+    expected = {name(0, 0): {"falls": 0, "entered": 0}, name(2, 4): {"falls": 0, "entered": 0}}
+    expected[name(0, 0)]["entered"] += 1
+    expected[name(2, 4)]["entered"] += 1
+    expected[name(2, 4)]["falls"] += 1
+    assert evaluate.falls_by_tile(kind, row, entered) == expected
+
+
 def test_plan_gives_every_method_the_same_routes():
     plan = evaluate.make_plan((1, 4, 5, 6), 3)
     for m in (1, 4, 5, 6):
@@ -127,10 +154,21 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     table = (out / "table4.md").read_text()
     for m, paper in ((1, "4.8"), (4, "20.5"), (5, "24.2"), (6, "25.5")):
         assert any(line.startswith(f"| {m} |") and f"| {paper} |" in line for line in table.splitlines())
-    for name, text in (("table4.md", table), ("breakdown.md", (out / "breakdown.md").read_text())):
-        rows = [line for line in text.splitlines() if line.startswith("|")]  # each row has the header's cells
-        assert len(rows) >= 6 and {line.count("|") for line in rows} == {rows[0].count("|")}, name
     data = json.loads((out / "table4.json").read_text())
+    breakdown = (out / "breakdown.md").read_text()
+    for name, text in (("table4.md", table), ("breakdown.md", breakdown)):
+        tables = [block.splitlines() for block in text.split("\n\n") if block.startswith("|")]
+        assert len(tables) == (1 if name == "table4.md" or "No method fell." in text else 2), name
+        for rows in tables:  # each row has its table's header's cells
+            assert len(rows) == 6 and {line.count("|") for line in rows} == {rows[0].count("|")}, name
+    if "No method fell." not in breakdown:  # the falls-by-tile table's totals are the methods' falls
+        totals = {line.split("|")[1].strip(): line.split("|")[-2].strip()
+                  for line in breakdown.split("\n\n")[-1].splitlines()[2:]}
+        assert totals == {m: str(data["methods"][m]["falls"]) for m in ("1", "4", "5", "6")}
+        for m in ("1", "4", "5", "6"):
+            by_tile = data["methods"][m]["falls_by_tile"].values()
+            assert sum(c["falls"] for c in by_tile) <= data["methods"][m]["falls"]
+            assert all(0 <= c["falls"] <= c["entered"] for c in by_tile)
     assert data["meta"]["seeds"] == [1000, 1001]
     assert data["meta"]["selector_trained_over_these_experts"] == {"single": True, "four": True}
     assert "trained over other expert checkpoints" not in run.stdout + table
@@ -195,6 +233,21 @@ def test_rule_commands_refuses_bad_input():
         rc.Args(seeds=(3,))
     with pytest.raises(go1_env.EnvError, match="--ahead"):
         rc.Args(ahead=-1.0)
+
+
+def test_rule_columns_single_out_the_hardest_stepping_stones():
+    rc = _rule_commands()
+    cfg = evaluate.eval_env_config()
+    env, params, terrains = evaluate.eval_maps(cfg, (1000, 1001))
+    # on each map, the centre of every tile, then a point on the border
+    centres = [np.concatenate([t.tile_centers.reshape(-1, 2), [[-3.0, 4.0]]]) for t in terrains]
+    cols = np.asarray(rc.rule_columns(env, terrains)(params, jax.numpy.asarray(np.stack(centres))))
+    for k, t in enumerate(terrains):
+        kinds, rows = t.tile_types.ravel(), t.tile_tiers.ravel()
+        hard = (kinds == T.STEPPING) & (rows == TIERS.index(0.5))
+        assert hard.any() and ((kinds == T.STEPPING) & ~hard).any()  # both kinds of stones are on these maps
+        expected = np.where(hard, rc.TYPES.index(rc.HARD), kinds)
+        assert cols[k, :-1].tolist() == expected.tolist() and cols[k, -1] == T.FLAT
 
 
 def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
