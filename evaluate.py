@@ -286,18 +286,24 @@ def tile_index(terrain: terrain_lib.Terrain, xy) -> tuple[np.ndarray, np.ndarray
     return np.clip(i, 0, tx - 1), np.clip(j, 0, ty - 1), inside
 
 
-def fall_tiles(terrains, xy, alive, fell) -> tuple[np.ndarray, np.ndarray]:
-    """Type and Table 2 row (tier index) of the tile each robot fell on, [maps, R] each; -1 where it
-    did not fall or fell off the tile grid. xy [T, maps, R, 2] and alive [T, maps, R] after each
-    step (as in route_distance), fell [maps, R]."""
+def fall_tiles(terrains, xy, alive, fell, dt: float) -> dict:
+    """Where each robot fell, [maps, R] each: "kind" and "row" (tier index) of the tile, -1 where it
+    did not fall or fell off the tile grid; the tile's "difficulty" and the robot's "x_in_tile" (m
+    past the tile's near edge along +x), NaN there; "time_s" of the fall. xy [T, maps, R, 2] and
+    alive [T, maps, R] after each step of dt seconds (as in route_distance), fell [maps, R]."""
     step = np.argmin(alive, axis=0)
     where = np.take_along_axis(xy, step[None, ..., None], axis=0)[0]  # [maps, R, 2]
-    kind, row = np.full(fell.shape, -1), np.full(fell.shape, -1)
+    out = {"kind": np.full(fell.shape, -1), "row": np.full(fell.shape, -1),
+           "difficulty": np.full(fell.shape, np.nan), "x_in_tile": np.full(fell.shape, np.nan),
+           "time_s": np.where(fell, (step + 1) * dt, np.nan)}
     for k, t in enumerate(terrains):
         i, j, inside = tile_index(t, where[k])
-        kind[k] = np.where(fell[k] & inside, t.tile_types[i, j], -1)
-        row[k] = np.where(fell[k] & inside, t.tile_tiers[i, j], -1)
-    return kind, row
+        on = fell[k] & inside
+        out["kind"][k] = np.where(on, t.tile_types[i, j], -1)
+        out["row"][k] = np.where(on, t.tile_tiers[i, j], -1)
+        out["difficulty"][k] = np.where(on, t.tile_difficulty[i, j], np.nan)
+        out["x_in_tile"][k] = np.where(on, where[k, :, 0] - i * t.tile_size, np.nan)
+    return out
 
 
 def command_use(command, alive) -> tuple[np.ndarray, np.ndarray]:
@@ -333,14 +339,29 @@ def falls_by_tile(kind, row, entered) -> dict:
     totals = entered.reshape(-1, len(TERRAIN_TYPES), len(TIERS)).sum(axis=0)
     out = {}
     for k, r in zip(*np.nonzero(totals)):
-        out[f"{TERRAIN_TYPES[k]}, {TIERS[r]} m/s row"] = {"falls": int(((kind == k) & (row == r)).sum()),
-                                                          "entered": int(totals[k, r])}
+        out[tile_class(k, r)] = {"falls": int(((kind == k) & (row == r)).sum()), "entered": int(totals[k, r])}
     return dict(sorted(out.items()))
 
 
-def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive, fall_tile) -> dict:
+def tile_class(kind: int, row: int) -> str:
+    return f"{TERRAIN_TYPES[kind]}, {TIERS[row]} m/s row"
+
+
+def fall_list(falls: dict, seeds, routes) -> list[dict]:
+    """One record per fall on the tile grid (fall_tiles' arrays for one method's robots, [maps, R])."""
+    out = []
+    for k, r in zip(*np.nonzero(falls["kind"] >= 0)):
+        out.append({"map_seed": int(seeds[k]), "route": int(routes[r]),
+                    "tile": tile_class(falls["kind"][k, r], falls["row"][k, r]),
+                    "difficulty": round(float(falls["difficulty"][k, r]), 3),
+                    "x_in_tile_m": round(float(falls["x_in_tile"][k, r]), 2),
+                    "time_s": round(float(falls["time_s"][k, r]), 2)})
+    return out
+
+
+def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive, falls: dict, entered, seeds) -> dict:
     """Per-method statistics; dist etc. are [maps, R] and command, alive [T, maps, R], for the
-    evaluation maps only; fall_tile = (*fall_tiles(...), tiles_entered(...))."""
+    evaluation maps (seeds) only; falls = fall_tiles(...), entered = tiles_entered(...)."""
     out = {}
     mean_cmd, share = command_use(command, alive)
     for m in sorted(set(plan.method.tolist())):
@@ -356,7 +377,8 @@ def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive, fall_t
             "mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
             "std_over_routes_m": float(routes.std()), "routes": int(routes.size),
             "falls": int(fell[:, cols].sum()), "per_map_m": per_map.tolist(), "per_type": types,
-            "falls_by_tile": falls_by_tile(*(f[:, cols] for f in fall_tile)),
+            "falls_by_tile": falls_by_tile(falls["kind"][:, cols], falls["row"][:, cols], entered[:, cols]),
+            "fall_list": fall_list({k: v[:, cols] for k, v in falls.items()}, seeds, plan.route[cols]),
             "mean_command_mps": float(mean_cmd[:, cols].mean()),
             "command_share": {str(t): float(v) for t, v in zip(TIERS, share[:, cols].mean(axis=(0, 1)))},
         }
@@ -617,9 +639,9 @@ def evaluate(args: Args) -> dict:
     dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     ne = len(args.seeds)
     xy, walking = trace["qpos"][:, :ne, :, :2], trace["alive"][:, :ne]
-    tiles = (*fall_tiles(terrains, xy, walking, fell[:ne]), tiles_entered(terrains, xy, walking))
-    results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne],
-                        trace["command"][:, :ne], trace["alive"][:, :ne], tiles)
+    results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne], trace["command"][:, :ne],
+                        walking, fall_tiles(terrains, xy, walking, fell[:ne], cfg.ctrl_dt), tiles_entered(terrains, xy, walking),
+                        args.seeds)
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),
             "noise_level": args.noise_level, "difficulty": list(args.difficulty),
             "device": jax.devices()[0].device_kind, "checkpoints": checkpoints,

@@ -54,9 +54,14 @@ def test_falls_are_placed_on_the_tile_they_happened_on():
                    [[3.5 * size, 4.5 * size], [2.0, 1.0], [7.6 * size, 0.5 * size]]])[:, None]
     alive = np.array([[True, True, True], [False, True, False], [False, True, False]])[:, None]
     fell = np.array([[True, False, True]])
-    kind, row = evaluate.fall_tiles([t], xy, alive, fell)
+    falls = evaluate.fall_tiles([t], xy, alive, fell, dt=0.02)
+    kind, row = falls["kind"], falls["row"]
     assert kind.tolist() == [[int(t.tile_types[2, 4]), -1, -1]]
     assert row.tolist() == [[int(t.tile_tiers[2, 4]), -1, -1]]
+    assert falls["difficulty"][0, 0] == pytest.approx(t.tile_difficulty[2, 4]) and np.isnan(falls["difficulty"][0, 1:]).all()
+    assert falls["x_in_tile"][0, 0] == pytest.approx(0.6 * size) and np.isnan(falls["x_in_tile"][0, 1:]).all()
+    assert falls["time_s"][0, 0] == pytest.approx(0.04) and np.isnan(falls["time_s"][0, 1])  # fell in step 2
+    assert falls["time_s"][0, 2] == pytest.approx(0.04)  # a fall on the border has a time but no tile
     # the first robot stood on tile (2, 4) up to its fall (not on (3, 4), where it slid after), the
     # second on tile (0, 0), the third on no tile
     entered = evaluate.tiles_entered([t], xy, alive)
@@ -69,6 +74,9 @@ def test_falls_are_placed_on_the_tile_they_happened_on():
     expected[name(2, 4)]["entered"] += 1
     expected[name(2, 4)]["falls"] += 1
     assert evaluate.falls_by_tile(kind, row, entered) == expected
+    assert evaluate.fall_list(falls, seeds=(1000,), routes=np.array([4, 0, 0])) == [
+        {"map_seed": 1000, "route": 4, "tile": name(2, 4), "difficulty": round(float(t.tile_difficulty[2, 4]), 3),
+         "x_in_tile_m": round(0.6 * size, 2), "time_s": 0.04}]
 
 
 def test_plan_gives_every_method_the_same_routes():
@@ -166,6 +174,7 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
                   for line in breakdown.split("\n\n")[-1].splitlines()[2:]}
         assert totals == {m: str(data["methods"][m]["falls"]) for m in ("1", "4", "5", "6")}
         for m in ("1", "4", "5", "6"):
+            assert len(data["methods"][m]["fall_list"]) == sum(c["falls"] for c in data["methods"][m]["falls_by_tile"].values())
             by_tile = data["methods"][m]["falls_by_tile"].values()
             assert sum(c["falls"] for c in by_tile) <= data["methods"][m]["falls"]
             assert all(0 <= c["falls"] <= c["entered"] for c in by_tile)
