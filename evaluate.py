@@ -196,7 +196,7 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
     @jax.jit
     def chunk(params, experts, sels, carry):
         def decision(carry, _):
-            state, alive, fell, fall_type, by_type = carry
+            state, alive, fell, by_type = carry
             choice = jax.vmap(lambda o: choose(sels, o))(state.obs)  # [M, R]
             if command_rule is not None:
                 ruled = command_rule(params, state)
@@ -205,22 +205,20 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
             which = jnp.where(exp >= 0, exp, choice)
 
             def substep(carry, _):
-                state, alive, fell, fall_type, by_type = carry
+                state, alive, fell, by_type = carry
                 act = jax.vmap(lambda w, o: ddqn_speed.stacked_action(actor_hidden, experts, w, o))(which, state.obs)
                 before = state.data.qpos[..., :2]
                 kind = type_under(params, before)
                 new = step(params, state, act)
                 dx = jnp.where(alive, new.data.qpos[..., 0] - before[..., 0], 0.0)
                 by_type = by_type + jax.nn.one_hot(kind, len(TERRAIN_TYPES)) * dx[..., None]
-                fell_now = alive & new.terminated
-                fall_type = jnp.where(fell_now, kind, fall_type)
-                fell = fell | fell_now
+                fell = fell | (alive & new.terminated)
                 alive = alive & ~(new.terminated | new.truncated)
                 trace = {"qpos": new.data.qpos, "command": new.command[..., 0],
                          "speed": new.metrics["speed/forward"], "alive": alive, "fell": fell}
-                return (new, alive, fell, fall_type, by_type), trace
+                return (new, alive, fell, by_type), trace
 
-            return jax.lax.scan(substep, (state, alive, fell, fall_type, by_type), None,
+            return jax.lax.scan(substep, (state, alive, fell, by_type), None,
                                 length=ddqn_speed.DECISION_STEPS)
 
         carry, trace = jax.lax.scan(decision, carry, None, length=chunk_decisions)
@@ -230,8 +228,7 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict, 
     def start(params):
         state = init(params)
         m, r = state.obs.shape[0], plan.route.size
-        return (state, jnp.ones((m, r), bool), jnp.zeros((m, r), bool), jnp.full((m, r), -1),
-                jnp.zeros((m, r, len(TERRAIN_TYPES))))
+        return (state, jnp.ones((m, r), bool), jnp.zeros((m, r), bool), jnp.zeros((m, r, len(TERRAIN_TYPES))))
 
     return jax.jit(start), chunk
 
@@ -251,7 +248,7 @@ def eval_maps(cfg: go1_env.EnvConfig, seeds, extra_terrains=()) -> tuple[go1_env
 def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hidden: dict, chunks: int,
                 noise_seed: int = 0, command_rule: Optional[Callable] = None) -> tuple[tuple, dict]:
     """All routes of `plan` for 10 s, in `chunks` compiled calls with progress between them.
-    Returns the final carry (state, alive, fell, fall_type, by_type) and the trace [T, maps, R, ...]
+    Returns the final carry (state, alive, fell, by_type) and the trace [T, maps, R, ...]
     on the host, with the spawn points' x as trace["start_x"] [maps, R]."""
     start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, DECISIONS // chunks, noise_seed, command_rule)
     carry = start(params)
@@ -272,9 +269,13 @@ def route_distance(start_x, x, alive) -> np.ndarray:
     """Displacement along the initial heading (+x), frozen at the step a robot's episode ended.
 
     start_x [...]; x, alive [T, ...] after each step; alive[t] False from the step of a fall on."""
-    ended = np.argmin(alive, axis=0)  # first step the robot was no longer alive
-    stop = np.where(alive.all(axis=0), alive.shape[0] - 1, ended)
-    return np.take_along_axis(x, stop[None], axis=0)[0] - start_x
+    return np.take_along_axis(x, last_step(alive)[None], axis=0)[0] - start_x
+
+
+def last_step(alive) -> np.ndarray:
+    """[...]: the step each episode ended in (the first one after which the robot was no longer
+    alive), or the last step for a robot that walked all of them. alive [T, ...] after each step."""
+    return np.where(alive.all(axis=0), alive.shape[0] - 1, np.argmin(alive, axis=0))
 
 
 def tile_index(terrain: terrain_lib.Terrain, xy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -291,7 +292,7 @@ def fall_tiles(terrains, xy, alive, fell, dt: float) -> dict:
     did not fall or fell off the tile grid; the tile's "difficulty" and the robot's "x_in_tile" (m
     past the tile's near edge along +x), NaN there; "time_s" of the fall. xy [T, maps, R, 2] and
     alive [T, maps, R] after each step of dt seconds (as in route_distance), fell [maps, R]."""
-    step = np.argmin(alive, axis=0)
+    step = last_step(alive)
     where = np.take_along_axis(xy, step[None, ..., None], axis=0)[0]  # [maps, R, 2]
     out = {"kind": np.full(fell.shape, -1), "row": np.full(fell.shape, -1),
            "difficulty": np.full(fell.shape, np.nan), "x_in_tile": np.full(fell.shape, np.nan),
@@ -359,11 +360,12 @@ def fall_list(falls: dict, seeds, routes) -> list[dict]:
     return out
 
 
-def summarise(plan: Plan, dist, fell, fall_type, by_type, command, alive, falls: dict, entered, seeds) -> dict:
+def summarise(plan: Plan, dist, fell, by_type, command, alive, falls: dict, entered, seeds) -> dict:
     """Per-method statistics; dist etc. are [maps, R] and command, alive [T, maps, R], for the
     evaluation maps (seeds) only; falls = fall_tiles(...), entered = tiles_entered(...)."""
     out = {}
     mean_cmd, share = command_use(command, alive)
+    fall_type = np.where(falls["kind"] >= 0, falls["kind"], terrain_lib.FLAT)  # off the tile grid: the flat border
     for m in sorted(set(plan.method.tolist())):
         cols = plan.method == m
         per_map = dist[:, cols].mean(axis=1)  # mean over the routes of each map
@@ -635,11 +637,11 @@ def evaluate(args: Args) -> dict:
           f"{jax.devices()[0].platform}")
     carry, trace = run_rollout(env, plan, params, experts, actor_hidden, sels, q_hidden, args.chunks,
                                args.noise_seed)
-    state, alive, fell, fall_type, by_type = carry
+    state, alive, fell, by_type = carry
     dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     ne = len(args.seeds)
     xy, walking = trace["qpos"][:, :ne, :, :2], trace["alive"][:, :ne]
-    results = summarise(plan, dist[:ne], fell[:ne], fall_type[:ne], by_type[:ne], trace["command"][:, :ne],
+    results = summarise(plan, dist[:ne], fell[:ne], by_type[:ne], trace["command"][:, :ne],
                         walking, fall_tiles(terrains, xy, walking, fell[:ne], cfg.ctrl_dt), tiles_entered(terrains, xy, walking),
                         args.seeds)
     meta = {"seeds": list(args.seeds), "maps": ne, "routes_per_map": args.episodes, "methods": list(args.methods),

@@ -84,19 +84,14 @@ class Args:
 def rule_columns(env, terrains):
     """column_under(params, xy [maps, R, 2]) -> [maps, R]: the column of a rule table (TYPES) for
     the tile under each point of map k = terrains[k]: its type, or HARD for stepping stones of the
-    0.5 m/s row; the border counts as flat."""
+    0.5 m/s row; the border counts as flat. It is ddqn_speed.tile_type_under on a copy of the
+    params whose tile types are these columns."""
+    kinds = np.stack([t.tile_types for t in terrains])  # [maps, tx, ty]
+    rows = np.stack([t.tile_tiers for t in terrains])
+    columns = jnp.asarray(np.where((kinds == terrain_lib.STEPPING) & (rows == TIERS.index(0.5)),
+                                   TYPES.index(HARD), kinds))
     type_under = ddqn_speed.over_maps(lambda p, xy: ddqn_speed.tile_type_under(env, p, xy), (None, 0))
-    tile_rows = jnp.asarray(np.stack([t.tile_tiers for t in terrains]))  # [maps, tx, ty] tier index
-    tx, ty = env.tiles_shape
-
-    def column_under(params, xy):
-        kind = type_under(params, xy)
-        ij = jnp.floor(xy / env.cfg.terrain.tile_size).astype(jnp.int32)
-        row = tile_rows[jnp.arange(xy.shape[0])[:, None], jnp.clip(ij[..., 0], 0, tx - 1),
-                        jnp.clip(ij[..., 1], 0, ty - 1)]
-        return jnp.where((kind == terrain_lib.STEPPING) & (row == TIERS.index(0.5)), TYPES.index(HARD), kind)
-
-    return column_under
+    return lambda params, xy: type_under(params.replace(tile_types=columns), xy)
 
 
 def run(args: Args) -> dict:

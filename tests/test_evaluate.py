@@ -69,6 +69,7 @@ def test_falls_are_placed_on_the_tile_they_happened_on():
     assert entered[0, 0, t.tile_types[2, 4], t.tile_tiers[2, 4]] == 1
     assert entered[0, 1, t.tile_types[0, 0], t.tile_tiers[0, 0]] == 1 and entered[0, 2].sum() == 0
     name = lambda i, j: f"{T.TERRAIN_TYPES[t.tile_types[i, j]]}, {TIERS[t.tile_tiers[i, j]]} m/s row"
+    # the two tiles may be of one class: count into the expected dict
     expected = {name(0, 0): {"falls": 0, "entered": 0}, name(2, 4): {"falls": 0, "entered": 0}}
     expected[name(0, 0)]["entered"] += 1
     expected[name(2, 4)]["entered"] += 1
