@@ -297,11 +297,8 @@ def over_maps(fn, robot_axes, map_axes=None):
 
 def tile_type_under(env: go1_env.Go1Env, params: go1_env.EnvParams, xy) -> jax.Array:
     """Terrain type index of the tile under xy; the border counts as flat."""
-    tile = jnp.floor(xy / env.cfg.terrain.tile_size).astype(jnp.int32)
-    tx, ty = env.tiles_shape
-    inside = (tile[0] >= 0) & (tile[0] < tx) & (tile[1] >= 0) & (tile[1] < ty)
-    kind = params.tile_types[jnp.clip(tile[0], 0, tx - 1), jnp.clip(tile[1], 0, ty - 1)]
-    return jnp.where(inside, kind, terrain_lib.FLAT)
+    i, j, inside = terrain_lib.tile_of(xy, env.cfg.terrain.tile_size, env.tiles_shape)
+    return jnp.where(inside, params.tile_types[i, j], terrain_lib.FLAT)
 
 
 def decision_window(env: go1_env.Go1Env, actor_hidden, params, experts: Experts, state: go1_env.State,

@@ -278,15 +278,6 @@ def last_step(alive) -> np.ndarray:
     return np.where(alive.all(axis=0), alive.shape[0] - 1, np.argmin(alive, axis=0))
 
 
-def tile_index(terrain: terrain_lib.Terrain, xy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Tile (i, j) under points xy [..., 2] of a map, each [...], clipped to the grid, and whether
-    the point lies on the tile grid (not on the border)."""
-    tx, ty = terrain.tile_types.shape
-    i, j = np.moveaxis(np.floor(np.asarray(xy) / terrain.tile_size).astype(int), -1, 0)
-    inside = (i >= 0) & (i < tx) & (j >= 0) & (j < ty)
-    return np.clip(i, 0, tx - 1), np.clip(j, 0, ty - 1), inside
-
-
 def fall_tiles(terrains, xy, alive, fell, dt: float) -> dict:
     """Where each robot fell, [maps, R] each: "kind" and "row" (tier index) of the tile, -1 where it
     did not fall or fell off the tile grid; the tile's "difficulty" and the robot's "x_in_tile" (m
@@ -298,7 +289,7 @@ def fall_tiles(terrains, xy, alive, fell, dt: float) -> dict:
            "difficulty": np.full(fell.shape, np.nan), "x_in_tile": np.full(fell.shape, np.nan),
            "time_s": np.where(fell, (step + 1) * dt, np.nan)}
     for k, t in enumerate(terrains):
-        i, j, inside = tile_index(t, where[k])
+        i, j, inside = terrain_lib.tile_of(where[k], t.tile_size, t.tile_types.shape, np)
         on = fell[k] & inside
         out["kind"][k] = np.where(on, t.tile_types[i, j], -1)
         out["row"][k] = np.where(on, t.tile_tiers[i, j], -1)
@@ -326,7 +317,7 @@ def tiles_entered(terrains, xy, alive) -> np.ndarray:
     _, n_maps, n_robots = alive.shape
     out = np.zeros((n_maps, n_robots, len(TERRAIN_TYPES), len(TIERS)), np.int32)
     for k, t in enumerate(terrains):
-        i, j, inside = tile_index(t, xy[:, k])  # [T, R] each
+        i, j, inside = terrain_lib.tile_of(xy[:, k], t.tile_size, t.tile_types.shape, np)  # [T, R] each
         on = walked[:, k] & inside
         for r in range(n_robots):
             for a, b in set(zip(i[on[:, r], r].tolist(), j[on[:, r], r].tolist())):

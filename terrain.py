@@ -337,8 +337,19 @@ def add_step_obstacle(terrain: Terrain, x0: float, depth: float, height: float) 
 
 
 # ----------------------------------------------------------------------------------------------
-# Height lookup (JAX) and the MuJoCo heightfield
+# Tile and height lookup (JAX) and the MuJoCo heightfield
 # ----------------------------------------------------------------------------------------------
+
+def tile_of(xy, tile_size: float, grid_shape, xp=jnp):
+    """Tile (i, j) under points xy [..., 2] (world frame; tile i spans x in [i, i + 1) * tile_size),
+    each [...] and clipped to the grid, and whether the point lies on the grid rather than on the
+    flat border around it. xp = jax.numpy (traced code) or numpy (host arrays)."""
+    tile = xp.floor(xp.asarray(xy) / tile_size).astype(xp.int32)
+    i, j = tile[..., 0], tile[..., 1]
+    tx, ty = grid_shape
+    inside = (i >= 0) & (i < tx) & (j >= 0) & (j < ty)
+    return xp.clip(i, 0, tx - 1), xp.clip(j, 0, ty - 1), inside
+
 
 def height_at(heights: jnp.ndarray, origin: jnp.ndarray, scale: float, xy: jnp.ndarray) -> jnp.ndarray:
     """Terrain height under points xy [..., 2] (world frame), on MuJoCo's heightfield surface.

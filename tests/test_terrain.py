@@ -253,6 +253,17 @@ def _height_at(heights, origin, scale, xy):
                                   scale, jnp.asarray(xy, jnp.float32)))
 
 
+def test_tile_of_finds_the_tile_and_the_border_alike_in_numpy_and_jax(eval_terrain):
+    s, shape = eval_terrain.tile_size, eval_terrain.tile_types.shape  # 7 x 7 tiles
+    xy = np.array([[0.5 * s, 0.5 * s], [2.0 * s, 3.999 * s], [6.9 * s, 6.9 * s],  # on the grid
+                   [-0.1, 4.0], [7.0 * s + 0.1, 0.5 * s], [3.5 * s, -2.0]])  # on the border
+    expected_i, expected_j = [0, 2, 6, 0, 6, 3], [0, 3, 6, 0, 0, 0]  # border points: the nearest tile
+    for xp in (np, jnp):
+        i, j, inside = T.tile_of(xp.asarray(xy), s, shape, xp)
+        assert np.asarray(i).tolist() == expected_i and np.asarray(j).tolist() == expected_j, xp.__name__
+        assert np.asarray(inside).tolist() == [True] * 3 + [False] * 3, xp.__name__
+
+
 def test_height_at_on_a_known_slope(np_height):
     # a plane h = 0.3 x - 0.2 y + 0.1 sampled on a 0.1 m grid: every triangle is exact
     origin, scale = (-1.0, 2.0), 0.1
