@@ -115,8 +115,13 @@ class Args:
     report_episodes: int = 512
     """Greedy episodes on the training maps after training, for the chosen-speed report."""
     env: EnvConfig = field(default_factory=lambda: EnvConfig(
-        tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False, command_curriculum=False))
-    """The environment: the paper's 7x7 mixed layout (its seed comes from --terrain-seed)."""
+        tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False, command_curriculum=False,
+        noise_level_min=0.0))
+    """The environment: the paper's 7x7 mixed layout (its seed comes from --terrain-seed). Each
+    episode's observation noise is drawn between none and the experts' training noise
+    (--env.noise-level-min 0), so that the selector's choices hold from exact observations up;
+    --env.noise-level-min None trains at the training noise only, as the selectors before the
+    twelfth session did."""
 
     def __post_init__(self):
         terrain_lib.tier_row(self.expert_speed)
@@ -545,7 +550,7 @@ def restore(path, args: Args, ts: TrainState, files: list[dict], env_params) -> 
     extra_path = Path(path).with_name("trainstate.msgpack")
     if extra_path.is_file():
         extra = ppo_expert.read_blob(extra_path)
-        if extra.get("iteration") == payload["iteration"]:
+        if extra.get("iteration") == payload["iteration"] and not go1_env.missing_state_fields(extra["env_state"]):
             m, n = args.num_maps, args.num_envs // args.num_maps
             compact = {k: np.asarray(v).reshape((m * n,) + np.asarray(v).shape[2:])
                        for k, v in extra["env_state"].items()}
@@ -681,7 +686,7 @@ def train(args: Args) -> Path:
         table = choice_report(choices, out, f"Chosen speed per terrain type, greedy selector ({args.experts}), "
                                             f"{args.report_episodes} episodes on the training maps")
         print(table)
-    print(f"done: {env_steps:,} env steps in {wall_before + time.time() - t0:.0f} s, checkpoint {ckpt}")
+    print(f"done: {env_steps:,} env steps in {wall_before + time.time() - t0:.0f} s, checkpoint {saved or ckpt}")
     return ckpt
 
 

@@ -171,6 +171,10 @@ class EnvConfig:
     """Reward weights; None = the tier's weights (TIER_REWARDS)."""
     noise_level: float = 1.0
     """Scale of legged_gym's uniform observation noise; 0 disables it."""
+    noise_level_min: Optional[float] = None
+    """If set, each episode draws its own noise scale uniformly from [noise_level_min, noise_level]
+    (a selector that meets every level from exact observations up, README "Observation noise at
+    evaluation"); None = every episode at noise_level."""
     curriculum: bool = True
     """Train layout only: move a robot one difficulty level up after a well-tracked episode and one
     down after a fall or a poor one (legged_gym's terrain curriculum)."""
@@ -198,6 +202,10 @@ class EnvConfig:
             raise EnvError(f"ctrl_dt {self.ctrl_dt} s must be a whole multiple of sim_dt {self.sim_dt} s")
         if not 0.0 <= self.tier_speed_fraction <= 1.0:
             raise EnvError(f"tier_speed_fraction {self.tier_speed_fraction}: must lie in [0, 1]")
+        if self.noise_level < 0 or (self.noise_level_min is not None
+                                    and not 0.0 <= self.noise_level_min <= self.noise_level):
+            raise EnvError(f"noise_level {self.noise_level} must be >= 0 and noise_level_min "
+                           f"{self.noise_level_min} must lie in [0, noise_level]")
         if self.start_speed_max < 0 or not 0.0 <= self.start_speed_fraction <= 1.0:
             raise EnvError(f"start_speed_max {self.start_speed_max} must be >= 0 and start_speed_fraction "
                            f"{self.start_speed_fraction} must lie in [0, 1]")
@@ -262,6 +270,7 @@ class State:
     tile: jax.Array  # [2] int: spawn tile (in the train layout tile[0] is the difficulty level)
     spawn_xy: jax.Array  # [2]
     ep_return: jax.Array  # [] return of the episode so far
+    noise_level: jax.Array  # [] this episode's observation-noise scale (EnvConfig.noise_level_min)
     key: jax.Array
     metrics: dict  # reward/<term> (weighted, times dt) and episode statistics, see `step`
 
@@ -381,11 +390,12 @@ class Go1Env:
         self.upper_limit = np.array(m.jnt_range[1:, 1], dtype=np.float32)
         s = cfg.reward_scales
         self.reward_weights = {name: getattr(s, name) * cfg.ctrl_dt for name in REWARD_TERMS}
-        # legged_gym noise scales, already multiplied by the observation scales
+        # legged_gym noise scales, already multiplied by the observation scales; each episode
+        # multiplies them by its State.noise_level
         self.noise_vec = np.concatenate([
             np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05), np.zeros(3),
             np.full(12, 0.01), np.full(12, 1.5 * 0.05), np.zeros(12), np.full(187, 0.1 * 5.0),
-        ]).astype(np.float32) * cfg.noise_level
+        ]).astype(np.float32)
         self.obs_scales = dict(lin_vel=2.0, ang_vel=0.25, dof_vel=0.05, height=5.0)
         self.command_scale = np.array([2.0, 2.0, 0.25], dtype=np.float32)
 
@@ -437,8 +447,9 @@ class Go1Env:
         h = self.terrain_height(params, world)
         return jnp.clip(qpos[2] - 0.5 - h, -1.0, 1.0)
 
-    def observe(self, params, qpos, qvel, command, last_action, key) -> jax.Array:
-        """The 235-dim observation of legged_gym (§1a of the fact sheet), [235]."""
+    def observe(self, params, qpos, qvel, command, last_action, key, noise_level) -> jax.Array:
+        """The 235-dim observation of legged_gym (§1a of the fact sheet) with its uniform noise
+        times noise_level (a [] scale), [235]."""
         rot = quat_to_mat(qpos[3:7])
         lin_vel = rot.T @ qvel[:3]  # free joint: linear velocity in world frame
         ang_vel = qvel[3:6]  # free joint: angular velocity in the body frame
@@ -454,7 +465,7 @@ class Go1Env:
             last_action,  # [36:48]
             self.height_scan(params, qpos) * sc["height"],  # [48:235]
         ])
-        noise = jax.random.uniform(key, obs.shape, minval=-1.0, maxval=1.0) * self.noise_vec
+        noise = jax.random.uniform(key, obs.shape, minval=-1.0, maxval=1.0) * self.noise_vec * noise_level
         return jnp.clip(obs + noise, -100.0, 100.0)
 
     # -- commands -----------------------------------------------------------------------------
@@ -545,7 +556,11 @@ class Go1Env:
         command = jnp.array([vx, 0.0, 0.0])
         command = command.at[2].set(self.heading_command(yaw, qpos))
         zeros12 = jnp.zeros(NUM_ACTIONS)
-        obs = self.observe(params, qpos, qvel, command, zeros12, k_obs)
+        noise_level = jnp.asarray(self.cfg.noise_level, jnp.float32)
+        if self.cfg.noise_level_min is not None:  # (without it the keys are split as they always were)
+            key, k_noise = jax.random.split(key)
+            noise_level = jax.random.uniform(k_noise, minval=self.cfg.noise_level_min, maxval=self.cfg.noise_level)
+        obs = self.observe(params, qpos, qvel, command, zeros12, k_obs, noise_level)
         metrics = zero_metrics(())
         return State(
             data=data, obs=obs, final_obs=obs, reward=jnp.zeros(()),
@@ -553,7 +568,7 @@ class Go1Env:
             command=command, heading=jnp.asarray(yaw, jnp.float32), last_action=zeros12,
             last_dof_vel=zeros12, feet_air_time=jnp.zeros(4), last_contact=jnp.zeros(4, bool),
             torques=zeros12, step_count=jnp.zeros((), jnp.int32), tile=tile.astype(jnp.int32),
-            spawn_xy=xy, ep_return=jnp.zeros(()), key=key, metrics=metrics,
+            spawn_xy=xy, ep_return=jnp.zeros(()), noise_level=noise_level, key=key, metrics=metrics,
         )
 
     def reset_where(self, params: EnvParams, state: State, mask: jax.Array) -> State:
@@ -651,7 +666,10 @@ class Go1Env:
         done = terminated | truncated
 
         key, k_obs = jax.random.split(state.key)
-        obs = self.observe(params, qpos, qvel, command, action, k_obs)
+        # a fixed level stays a compile-time constant: the compiled step, and so its rounding, is the
+        # one every shipped result was computed with
+        noise_level = cfg.noise_level if cfg.noise_level_min is None else state.noise_level
+        obs = self.observe(params, qpos, qvel, command, action, k_obs, noise_level)
         ep_return = state.ep_return + reward
         metrics = {f"reward/{n}": v for n, v in weighted.items()}
         metrics.update({
@@ -705,7 +723,7 @@ def build_mj_model(cfg: EnvConfig, terrain: terrain_lib.Terrain) -> mujoco.MjMod
 _DATA_FIELDS = ("qpos", "qvel", "qacc_warmstart", "ctrl", "time")
 _STATE_FIELDS = ("obs", "final_obs", "reward", "terminated", "truncated", "command", "heading",
                  "last_action", "last_dof_vel", "feet_air_time", "last_contact", "torques",
-                 "step_count", "tile", "spawn_xy", "ep_return", "key")
+                 "step_count", "tile", "spawn_xy", "ep_return", "noise_level", "key")
 
 
 def compact_state(state: State) -> dict:
@@ -715,8 +733,16 @@ def compact_state(state: State) -> dict:
     return out
 
 
+def missing_state_fields(compact: dict) -> list[str]:
+    """The fields `expand_state` needs that `compact` lacks (a file from an older version)."""
+    return [f for f in (*(f"data.{f}" for f in _DATA_FIELDS), *_STATE_FIELDS) if f not in compact]
+
+
 def expand_state(params: EnvParams, compact: dict) -> State:
     """Inverse of `compact_state` for a batch: the next `step` gives the same result."""
+    missing = missing_state_fields(compact)
+    if missing:
+        raise EnvError(f"saved robot states lack {', '.join(missing)} (written by an older version)")
     n = compact["obs"].shape[0]
     data = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params.data0)
     data = data.replace(**{f: jnp.asarray(compact[f"data.{f}"]) for f in _DATA_FIELDS})

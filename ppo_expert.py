@@ -641,7 +641,8 @@ def restore_train_state(path, args: Args, init_ts: TrainState, env, env_params,
     exact = False
     if env_file.is_file():
         blob = read_blob(env_file)
-        if blob.get("iteration") == payload["iteration"] and blob["state"]["obs"].shape[0] == args.num_envs:
+        if (blob.get("iteration") == payload["iteration"] and blob["state"]["obs"].shape[0] == args.num_envs
+                and not go1_env.missing_state_fields(blob["state"])):
             env_state = go1_env.expand_state(env_params, blob["state"])
             ts = ts.replace(env_state=put_global(env_state, env_sharding))
             exact = True

@@ -14,7 +14,9 @@
 # selectors' folders and tar names, so that two calls over different experts can run side by side.
 set -uo pipefail
 iters=${1:?usage: scripts/gpu_selectors.sh ITERATIONS [NUM_ENVS] [UPDATES] [SECONDS]}
-envs=${2:-4096}; updates=${3:-250}; secs=${4:-330}; extra=${SELECTOR_ARGS:-}
+# SECONDS covers the greedy choice report after training too: 40 iterations on a cold H100 took
+# about 305 s and the report about 60 s more (twelfth session), hence the default.
+envs=${2:-4096}; updates=${3:-250}; secs=${4:-430}; extra=${SELECTOR_ARGS:-}
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
        XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache PYTHONUNBUFFERED=1
 experts=${EXPERT_DIR:-runs/experts}; keep=${EXPERT_DIR:+1}; tag=${TAG:-}

@@ -247,6 +247,15 @@ def test_end_to_end(ddqn_run, expert_dir):
     assert "done: 8,000 env steps" in ddqn_run.stdout
 
 
+def test_selector_episodes_draw_their_noise_level(ddqn_run):
+    """By default each selector episode observes with its own noise scale in [0, 1] x the
+    experts' training noise (README item 21)."""
+    assert ddqn_run.args.env.noise_level_min == 0.0 and ddqn_run.args.env.noise_level == 1.0
+    level = np.asarray(ddqn_run.ts.env_state.noise_level).ravel()
+    assert level.size == TINY["num_envs"]
+    assert level.min() >= 0.0 and level.max() <= 1.0 and np.unique(level).size == level.size
+
+
 def test_save_load_gives_identical_q_values(ddqn_run):
     ts = ddqn_run.ts
     assert float(ts.normalizer.count) > 100  # fitted to the rollouts: part of what is compared

@@ -186,6 +186,33 @@ def test_observation_noise_is_legged_gyms(train_env, np_scan, unbatch):
     assert np.abs(dev).max() > 0.05 and abs(dev.mean()) < 0.01  # there is noise, and it is centred
 
 
+def test_noise_level_drawn_per_episode(train_env, np_scan):
+    """noise_level_min: each episode (reset and reset_where) draws its own noise scale in
+    [noise_level_min, noise_level], and its observations carry noise of that scale; the default
+    config gives every episode noise_level and leaves the other draws as they were."""
+    n = 64
+    keys = jax.random.split(jax.random.key(5), n)
+    fixed = train_env.reset(train_env.params, keys)
+    np.testing.assert_array_equal(np.asarray(fixed.noise_level), 1.0)
+    cfg = dataclasses.replace(train_env.env.cfg, noise_level_min=0.0)
+    env = go1_env.Go1Env(cfg, train_env.terrain)
+    drawn = jax.jit(jax.vmap(env.reset, (None, 0)))(train_env.params, keys)
+    again = jax.jit(jax.vmap(env.reset_where, (None, 0, 0)))(train_env.params, drawn, jnp.ones(n, bool))
+    t = train_env.terrain
+    for state in (drawn, again):
+        level = np.asarray(state.noise_level)
+        assert level.min() >= 0.0 and level.max() <= 1.0 and level.min() < 0.2 and level.max() > 0.8
+        clean = np.stack([np_scan(t.heights, t.origin, t.scale, q) for q in np.asarray(state.data.qpos)])
+        dev = np.abs(np.asarray(state.obs)[:, 48:] / 5.0 - clean).max(axis=1)  # height noise: 0.1 m x level
+        assert np.all(dev <= 0.1 * level + 1e-5)
+        assert np.all(dev >= 0.05 * level - 1e-5)  # 187 uniform draws: the largest is near the bound
+    np.testing.assert_array_equal(np.asarray(drawn.tile), np.asarray(fixed.tile))
+    np.testing.assert_array_equal(np.asarray(drawn.data.qpos), np.asarray(fixed.data.qpos))
+    for bad in (dict(noise_level_min=-0.1), dict(noise_level_min=1.5), dict(noise_level=-1.0)):
+        with pytest.raises(EnvError, match="noise_level"):
+            dataclasses.replace(train_env.env.cfg, **bad)
+
+
 # ----------------------------------------------------------------------------------------------
 # height scan
 # ----------------------------------------------------------------------------------------------
@@ -202,7 +229,7 @@ def test_height_scan_in_reset_obs_matches_numpy(eval_env, eval_start, np_scan):
 
 def _observe(compiled, params, qpos):
     return np.asarray(compiled.observe(params, jnp.asarray(qpos, jnp.float32), jnp.zeros(18), jnp.zeros(3),
-                                       jnp.zeros(12), jax.random.key(0)))
+                                       jnp.zeros(12), jax.random.key(0), compiled.env.cfg.noise_level))
 
 
 def test_height_scan_on_a_known_slope(eval_env):
