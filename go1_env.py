@@ -170,7 +170,8 @@ class EnvConfig:
     rewards: Optional[RewardScales] = None
     """Reward weights; None = the tier's weights (TIER_REWARDS)."""
     noise_level: float = 1.0
-    """Scale of legged_gym's uniform observation noise; 0 disables it."""
+    """Scale of legged_gym's uniform observation noise; 0 disables it. With noise_level_min, the top
+    of each episode's draw."""
     noise_level_min: Optional[float] = None
     """If set, each episode draws its own noise scale uniformly from [noise_level_min, noise_level]
     (a selector that meets every level from exact observations up, README "Observation noise at
