@@ -686,7 +686,7 @@ def train(args: Args) -> Path:
         table = choice_report(choices, out, f"Chosen speed per terrain type, greedy selector ({args.experts}), "
                                             f"{args.report_episodes} episodes on the training maps")
         print(table)
-    print(f"done: {env_steps:,} env steps in {wall_before + time.time() - t0:.0f} s, checkpoint {saved or ckpt}")
+    print(f"done: {env_steps:,} env steps in {wall_before + time.time() - t0:.0f} s, checkpoint {saved or 'none written'}")
     return ckpt
 
 

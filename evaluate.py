@@ -107,10 +107,10 @@ class Args:
             raise EnvError(f"--episodes {self.episodes}: the 7x7 grid has 1-7 routes per map")
         if DECISIONS % self.chunks:
             raise EnvError(f"--chunks {self.chunks} must divide the {DECISIONS} decisions")
-        if self.noise_level < 0:
-            raise EnvError(f"--noise-level {self.noise_level} must be >= 0")
-        try:  # the terrain config owns the range check
+        try:  # the env and terrain configs own the range checks
             eval_env_config(self.noise_level, self.difficulty)
+        except EnvError as e:
+            raise EnvError(f"--noise-level: {e}") from None
         except TerrainError as e:
             raise EnvError(f"--difficulty: {e}") from None
 

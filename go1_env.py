@@ -203,10 +203,10 @@ class EnvConfig:
             raise EnvError(f"ctrl_dt {self.ctrl_dt} s must be a whole multiple of sim_dt {self.sim_dt} s")
         if not 0.0 <= self.tier_speed_fraction <= 1.0:
             raise EnvError(f"tier_speed_fraction {self.tier_speed_fraction}: must lie in [0, 1]")
-        if self.noise_level < 0 or (self.noise_level_min is not None
-                                    and not 0.0 <= self.noise_level_min <= self.noise_level):
-            raise EnvError(f"noise_level {self.noise_level} must be >= 0 and noise_level_min "
-                           f"{self.noise_level_min} must lie in [0, noise_level]")
+        if self.noise_level < 0:
+            raise EnvError(f"noise_level {self.noise_level} must be >= 0")
+        if self.noise_level_min is not None and not 0.0 <= self.noise_level_min <= self.noise_level:
+            raise EnvError(f"noise_level_min {self.noise_level_min} must lie in [0, noise_level {self.noise_level}]")
         if self.start_speed_max < 0 or not 0.0 <= self.start_speed_fraction <= 1.0:
             raise EnvError(f"start_speed_max {self.start_speed_max} must be >= 0 and start_speed_fraction "
                            f"{self.start_speed_fraction} must lie in [0, 1]")
