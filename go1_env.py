@@ -9,13 +9,18 @@ and Speed Control in Complex Environments, Appl. Sci. 14(19):8697, 2024, §2.4-3
 legged_gym's definitions (Rudin et al., Learning to Walk in Minutes Using Massively Parallel Deep
 Reinforcement Learning, CoRL 2021):
   - 50 Hz policy, PD control at 250 Hz (5 substeps of 0.004 s): tau = Kp (q* - q) - Kd qdot, clipped
-    to the torque limits, q* = q_default + action_scale * action.
+    to the torque limits and a torque-speed curve, q* = q_default + action_scale * action; joint
+    friction and armature in assets/go1.xml.
+  - Domain randomisation per episode (`Dynamics`, EnvConfig.randomize): ground friction, trunk mass
+    and centre of mass, link masses, Kp / Kd, motor strength, joint friction and armature, an
+    action delay of up to one policy step, and pushes.
   - The 235-dim observation in legged_gym's layout and scales: 48 proprioceptive values, then the
     187-point height scan (17 x 11 points, 0.1 m, yaw-aligned), optional uniform noise.
   - Forward-speed command drawn per episode from the tier's Table 2 range, vy = 0, yaw rate from a
     heading controller that holds the spawn heading. `set_command` changes it from outside.
   - Every reward term of the paper's Table 1 with legged_gym's definitions and weights (times dt),
-    one function per term, each logged as `reward/<term>`.
+    and legged_gym's joint-position, joint-speed and torque limit terms, one function per term,
+    each logged as `reward/<term>`.
   - A fall (a trunk sphere touches the terrain or the trunk flips; with feet-only collisions, the
     trunk within `fall_height` of the ground)
     terminates; the 10 s limit and leaving the map truncate. Auto-reset re-samples tile, heading
@@ -97,13 +102,23 @@ class RewardScales:
     feet_air_time: float = 1.0
     """sum over feet touching down of (air time - 0.5 s); 0 when the command is below 0.1 m/s."""
     collision: float = -1.0
-    """number of calves (knee or shin sphere) touching the terrain."""
+    """number of legs whose hip, thigh or calf (a sphere other than the foot) touches the terrain."""
     action_rate: float = -0.01
     """sum (a_prev - a)^2."""
+    dof_pos_limits: float = -10.0
+    """sum of how far (rad) joints are past their soft limits (legged_gym's A1/Go1 weight; the soft
+    range is EnvConfig.soft_dof_pos_limit of Table 3's)."""
+    dof_vel_limits: float = -1.0
+    """sum of how far (rad/s, each clipped at 1) joint speeds are past soft_dof_vel_limit times the
+    motors' speed limits (legged_gym's term; ours the weight)."""
+    torque_limits: float = -0.05
+    """sum of how far (N m) torques are past soft_torque_limit times the torque limits (legged_gym's
+    term; ours the weight)."""
 
     RANGES: ClassVar[dict] = {name: (-1e3, 1e3) for name in (
         "tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "torques", "dof_acc",
-        "feet_air_time", "collision", "action_rate")}
+        "feet_air_time", "collision", "action_rate", "dof_pos_limits", "dof_vel_limits",
+        "torque_limits")}
 
 
 TIER_REWARDS = {
@@ -118,6 +133,14 @@ TIER_REWARDS = {
 }
 
 
+# The experts' training recipe beyond the paper, keyed by tier (docs/implementation.md, "Training
+# recipe"): the Table 2 row whose ground each trains on (the 3.5 m/s row is nearly flat, so the
+# 3.5 m/s expert trains on the 2.5 m/s row's) and the top of the handover starts (the selector
+# hands a running robot to a slower expert, so the three slower ones learn to take over at speed).
+TIER_GROUND = {0.5: 0.5, 1.5: 1.5, 2.5: 2.5, 3.5: 2.5}
+TIER_START_SPEED = {0.5: 3.5, 1.5: 3.5, 2.5: 3.5, 3.5: 0.0}
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """The Go1 environment. SI units: m, s, rad, N m."""
@@ -129,17 +152,59 @@ class EnvConfig:
     """The map. terrain.layout 'train' builds the tier's training grid (terrain.tier is set to
     `terrain_tier`, by default `tier`); 'eval' the paper's 7x7 mixed grid; 'flat' a flat grid."""
     terrain_tier: Optional[float] = None
-    """Train layout: the tier whose Table 2 row builds the training ground; None = this expert's own
-    row, as in the paper. Our deviation for the 3.5 m/s expert, whose own row is nearly flat: 2.5
-    trains it on the 2.5 m/s row's ground, with its own commands and rewards (docs/implementation.md)."""
+    """Train layout: the tier whose Table 2 row builds the training ground; None = the tier's
+    recipe (TIER_GROUND: its own row, as in the paper, but the 2.5 m/s row for the 3.5 m/s expert,
+    whose own row is nearly flat)."""
     contacts: Literal["legs", "legs_shins", "feet"] = "legs"
-    """Geoms that touch the terrain: 'legs' = feet + knees + 4 trunk spheres (12 spheres);
-    'legs_shins' adds a mid-calf sphere per leg (16); 'feet' = the 4 feet only (a fall is then seen
-    from the trunk's height and tilt alone)."""
+    """Geoms that touch the terrain: 'legs' = feet, knees, thighs, hips and 4 trunk spheres (20
+    spheres); 'legs_shins' adds a mid-calf sphere per leg (24); 'feet' = the 4 feet only (a fall is
+    then seen from the trunk's height and tilt alone)."""
     kp: float = 20.0
     """PD stiffness (N m / rad), legged_gym's Go1 value."""
     kd: float = 0.5
-    """PD damping (N m s / rad)."""
+    """PD damping (N m s / rad); it also stands for the joints' viscous damping (none in go1.xml)."""
+    motor_speed_limits: tuple[float, float, float] = (30.1, 30.1, 20.06)
+    """Joint speed (rad/s) at which the hip / thigh / knee motors give no more torque in the
+    direction of motion (the Unitree Go1 URDF's velocity limits)."""
+    full_torque_speed: float = 0.5
+    """Torque-speed curve: the full torque up to this fraction of the speed limit, then falling
+    linearly to 0 at the limit (a motor's back-EMF line); braking torque is never reduced."""
+    soft_dof_pos_limit: float = 0.9
+    """Share of Table 3's joint ranges (about their middle) inside which dof_pos_limits is 0
+    (legged_gym's A1 / Go1 value)."""
+    soft_dof_vel_limit: float = 0.9
+    """Share of motor_speed_limits above which dof_vel_limits penalises."""
+    soft_torque_limit: float = 0.9
+    """Share of the torque limits above which torque_limits penalises."""
+    randomize: Literal["off", "uniform", "edges"] = "uniform"
+    """Domain randomisation: 'uniform' draws every episode's dynamics from the ranges below (and
+    pushes the robot); 'off' is the nominal robot (evaluation); 'edges' fixes every range at its
+    harder end, with the pushes at full strength (a worst-case check)."""
+    ground_friction: tuple[float, float] = (0.4, 1.25)
+    """Friction coefficient of feet on the ground (nominal 1.0)."""
+    trunk_added_mass: tuple[float, float] = (-1.0, 2.0)
+    """kg added to the trunk's 5.204 kg (a payload or a battery)."""
+    trunk_com_offset: float = 0.05
+    """Trunk centre-of-mass shift, uniform within +-this on each axis (m)."""
+    link_mass_scale: tuple[float, float] = (0.9, 1.1)
+    """Factor on each leg link's mass and inertia."""
+    kp_scale: tuple[float, float] = (0.9, 1.1)
+    """Factor on Kp."""
+    kd_scale: tuple[float, float] = (0.9, 1.1)
+    """Factor on Kd."""
+    motor_strength: tuple[float, float] = (0.9, 1.1)
+    """Factor on each motor's torque (and torque limit)."""
+    joint_friction_scale: tuple[float, float] = (0.8, 1.2)
+    """Factor on go1.xml's joint friction loss."""
+    armature_scale: tuple[float, float] = (0.9, 1.1)
+    """Factor on go1.xml's armature."""
+    action_delay: tuple[float, float] = (0.0, 0.02)
+    """Delay (s) between a policy step and its new PD targets reaching the motors, at most one
+    policy step (the substeps before it keep the last step's targets)."""
+    push_interval_s: float = 5.0
+    """Every push_interval_s of an episode the trunk's horizontal velocity gets a kick."""
+    push_speed: float = 1.0
+    """Largest kick (m/s) per horizontal axis, uniform within +-push_speed (legged_gym: 1 m/s)."""
     action_scale: float = 0.25
     """q* = q_default + action_scale * action (rad per unit action)."""
     clip_actions: float = 100.0
@@ -197,12 +262,13 @@ class EnvConfig:
     down after a fall or a poor one (legged_gym's terrain curriculum)."""
     max_init_level: int = 2
     """Train layout: initial levels are drawn from 0..max_init_level."""
-    start_speed_max: float = 0.0
+    start_speed_max: Optional[float] = None
     """Handover starts: a `start_speed_fraction` share of the episodes that `reset` and the
     auto-reset begin have the trunk already moving forward, at U(0, start_speed_max) m/s along its
     heading, as when the selector hands a running robot to a slower expert. 0 = every episode
-    starts at rest (legged_gym). Episodes placed with `reset_to` (evaluation) take their speed
-    as an argument (default: at rest)."""
+    starts at rest (legged_gym); None = the tier's recipe (TIER_START_SPEED: 3.5 m/s for the 0.5,
+    1.5 and 2.5 m/s experts, 0 for 3.5). Episodes placed with `reset_to` (evaluation) take their
+    speed as an argument (default: at rest)."""
     start_speed_fraction: float = 0.5
     """Share of the episodes that get a handover start when start_speed_max > 0."""
     auto_reset: bool = True
@@ -217,17 +283,21 @@ class EnvConfig:
         heading_gain=(0.0, 10.0), max_yaw_rate=(0.0, 10.0), spawn_jitter=(0.0, 4.0),
         spawn_height=(0.05, 2.0), fall_height=(0.0, 1.0), tracking_sigma=(0.001, 10.0),
         air_time_target=(0.0, 5.0), noise_level=(0.0, 10.0), noise_level_min=(0.0, 10.0),
-        max_init_level=(0, 19), start_speed_max=(0.0, 5.0), start_speed_fraction=(0.0, 1.0))
+        max_init_level=(0, 19), start_speed_max=(0.0, 5.0), start_speed_fraction=(0.0, 1.0),
+        motor_speed_limits=(0.1, 1000.0), full_torque_speed=(0.0, 0.99),
+        soft_dof_pos_limit=(0.1, 1.0), soft_dof_vel_limit=(0.1, 1.0), soft_torque_limit=(0.1, 1.0),
+        ground_friction=(0.01, 5.0), trunk_added_mass=(-4.0, 20.0), trunk_com_offset=(0.0, 0.2),
+        link_mass_scale=(0.1, 10.0), kp_scale=(0.1, 10.0), kd_scale=(0.0, 10.0),
+        motor_strength=(0.1, 10.0), joint_friction_scale=(0.0, 10.0), armature_scale=(0.0, 10.0),
+        action_delay=(0.0, 3600.0), push_interval_s=(0.02, 3600.0), push_speed=(0.0, 5.0))
 
     def __post_init__(self):
         if terrain_lib.range_violation(self) is None:  # else check_ranges refuses it by its flag
             self._check_consistent()
-        ground = self.tier
-        if self.terrain_tier is not None:
-            try:
-                ground = terrain_lib.tier_row(self.terrain_tier).speed
-            except terrain_lib.TerrainError as e:
-                raise EnvError(f"terrain_tier: {e}") from None
+        try:
+            ground = terrain_lib.tier_row(self.ground_tier).speed
+        except terrain_lib.TerrainError as e:
+            raise EnvError(f"terrain_tier: {e}") from None
         if self.terrain.layout == "train" and self.terrain.tier != ground:
             object.__setattr__(self, "terrain", dataclasses.replace(self.terrain, tier=ground))
 
@@ -244,6 +314,27 @@ class EnvConfig:
         if self.noise_level_min is not None and self.noise_level_min > self.noise_level:
             raise EnvError(f"noise_level_min {self.noise_level_min} must not exceed noise_level "
                            f"{self.noise_level}")
+        for name in RANDOMIZED_RANGES:
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise EnvError(f"{name} ({lo}, {hi}): low must not exceed high")
+        if self.action_delay[1] > self.ctrl_dt + 1e-9:
+            raise EnvError(f"action_delay {self.action_delay[1]} s must lie in [0, {self.ctrl_dt}] "
+                           "(at most one policy step)")
+
+    @property
+    def ground_tier(self) -> float:
+        """The tier whose Table 2 row builds the train layout's ground."""
+        if self.terrain_tier is not None:
+            return self.terrain_tier
+        return TIER_GROUND.get(self.tier, self.tier)
+
+    @property
+    def start_speed_top(self) -> float:
+        """The top of the handover starts' speeds (m/s); 0 = every episode from rest."""
+        if self.start_speed_max is not None:
+            return self.start_speed_max
+        return TIER_START_SPEED.get(self.tier, 0.0)
 
     @property
     def n_substeps(self) -> int:
@@ -276,6 +367,28 @@ class EnvParams:
     command_range: jax.Array  # [2] forward-speed command range new episodes draw from (m/s)
 
 
+RANDOMIZED_RANGES = ("ground_friction", "trunk_added_mass", "link_mass_scale", "kp_scale",
+                     "kd_scale", "motor_strength", "joint_friction_scale", "armature_scale",
+                     "action_delay")
+
+
+@struct.dataclass
+class Dynamics:
+    """One episode's robot and ground (EnvConfig.randomize), an argument of the compiled step."""
+
+    friction: jax.Array  # [] feet-ground friction coefficient
+    trunk_mass: jax.Array  # [] kg added to the trunk
+    trunk_com: jax.Array  # [3] m added to the trunk's centre of mass
+    link_scale: jax.Array  # [12] factor on the mass and inertia of the hip, thigh, calf bodies
+    kp: jax.Array  # [] factor on Kp
+    kd: jax.Array  # [] factor on Kd
+    strength: jax.Array  # [12] factor on each motor's torque
+    joint_friction: jax.Array  # [] factor on the joints' friction loss
+    armature: jax.Array  # [] factor on the joints' armature
+    delay: jax.Array  # [] int: substeps of a policy step that still use the last step's targets
+    push: jax.Array  # [] bool: pushes on
+
+
 @struct.dataclass
 class State:
     """One robot. Batch it with vmap."""
@@ -298,6 +411,7 @@ class State:
     spawn_xy: jax.Array  # [2]
     ep_return: jax.Array  # [] return of the episode so far
     noise_level: jax.Array  # [] this episode's observation-noise scale (EnvConfig.noise_level_min)
+    dynamics: Dynamics  # this episode's randomised robot and ground
     key: jax.Array
     metrics: dict  # reward/<term> (weighted, times dt) and episode statistics, see `step`
 
@@ -363,12 +477,24 @@ def reward_feet_air_time(air_time, first_contact, command, target):
     return rew * (jnp.linalg.norm(command[:2]) > 0.1)
 
 
-def reward_collision(calf_contact):
-    return jnp.sum(calf_contact.astype(jnp.float32))
+def reward_collision(leg_contact):
+    return jnp.sum(leg_contact.astype(jnp.float32))
 
 
 def reward_action_rate(last_action, action):
     return jnp.sum(jnp.square(last_action - action))
+
+
+def reward_dof_pos_limits(dof_pos, soft_lower, soft_upper):
+    return jnp.sum(jnp.maximum(soft_lower - dof_pos, 0.0) + jnp.maximum(dof_pos - soft_upper, 0.0))
+
+
+def reward_dof_vel_limits(dof_vel, soft_limit):
+    return jnp.sum(jnp.clip(jnp.abs(dof_vel) - soft_limit, 0.0, 1.0))
+
+
+def reward_torque_limits(torques, soft_limit):
+    return jnp.sum(jnp.maximum(jnp.abs(torques) - soft_limit, 0.0))
 
 
 REWARD_TERMS = tuple(f.name for f in dataclasses.fields(RewardScales))
@@ -410,12 +536,24 @@ class Go1Env:
         self.trunk_body = m.body("trunk").id
         self.foot_geoms = np.array([m.geom(f"{leg}_foot").id for leg in LEGS])
         self.trunk_geoms = np.array([m.geom(n).id for n in ("trunk_fl", "trunk_fr", "trunk_rl", "trunk_rr")])
-        # per leg: the calf's penalised spheres (knee, shin) for the collision term
-        self.calf_geoms = np.array([[m.geom(f"{leg}_knee").id, m.geom(f"{leg}_shin").id] for leg in LEGS])
+        # per leg: the spheres whose touch the collision term counts (hip, thigh, knee, shin)
+        self.penalised_geoms = np.array([[m.geom(f"{leg}_{part}").id for part in PENALISED]
+                                         for leg in LEGS])
         self.default_pose = np.array(m.key("home").qpos[7:], dtype=np.float32)
         self.torque_limit = np.array(m.actuator_ctrlrange[:, 1], dtype=np.float32)
+        self.speed_limit = np.tile(np.asarray(cfg.motor_speed_limits, np.float32), 4)
         self.lower_limit = np.array(m.jnt_range[1:, 0], dtype=np.float32)
         self.upper_limit = np.array(m.jnt_range[1:, 1], dtype=np.float32)
+        mid, half = (self.upper_limit + self.lower_limit) / 2, (self.upper_limit - self.lower_limit) / 2
+        self.soft_lower = mid - cfg.soft_dof_pos_limit * half
+        self.soft_upper = mid + cfg.soft_dof_pos_limit * half
+        # what Dynamics changes in the model: the feet's and the ground's friction (MuJoCo takes
+        # the larger of a pair's two), the trunk's mass and centre of mass, the leg links' masses
+        # and inertias, the joints' friction loss and armature
+        ground = np.flatnonzero(m.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD)
+        self.friction_geoms = np.concatenate([self.foot_geoms, ground])
+        self.leg_bodies = np.array([m.body(f"{leg}_{part}").id for leg in LEGS
+                                    for part in ("hip", "thigh", "calf")])
         s = cfg.reward_scales
         self.reward_weights = {name: getattr(s, name) * cfg.ctrl_dt for name in REWARD_TERMS}
         # legged_gym noise scales, already multiplied by the observation scales; each episode
@@ -426,6 +564,54 @@ class Go1Env:
         ]).astype(np.float32)
         self.obs_scales = dict(lin_vel=2.0, ang_vel=0.25, dof_vel=0.05, height=5.0)
         self.command_scale = np.array([2.0, 2.0, 0.25], dtype=np.float32)
+
+    # -- dynamics -----------------------------------------------------------------------------
+    def nominal_dynamics(self) -> Dynamics:
+        """The robot of go1.xml on ground of friction 1, no delay, no pushes."""
+        one = jnp.ones(())
+        return Dynamics(friction=one, trunk_mass=jnp.zeros(()), trunk_com=jnp.zeros(3),
+                        link_scale=jnp.ones(12), kp=one, kd=one, strength=jnp.ones(12),
+                        joint_friction=one, armature=one, delay=jnp.zeros((), jnp.int32),
+                        push=jnp.zeros((), bool))
+
+    def sample_dynamics(self, key) -> Dynamics:
+        """One episode's Dynamics under cfg.randomize ('edges': each range's harder end)."""
+        cfg = self.cfg
+        if cfg.randomize == "off":
+            return self.nominal_dynamics()
+        n = cfg.n_substeps
+        if cfg.randomize == "edges":
+            return Dynamics(
+                friction=jnp.asarray(cfg.ground_friction[0]), trunk_mass=jnp.asarray(cfg.trunk_added_mass[1]),
+                trunk_com=jnp.zeros(3), link_scale=jnp.full(12, cfg.link_mass_scale[1]),
+                kp=jnp.asarray(cfg.kp_scale[0]), kd=jnp.asarray(cfg.kd_scale[0]),
+                strength=jnp.full(12, cfg.motor_strength[0]),
+                joint_friction=jnp.asarray(cfg.joint_friction_scale[1]),
+                armature=jnp.asarray(cfg.armature_scale[1]),
+                delay=jnp.asarray(int(round(cfg.action_delay[1] / cfg.sim_dt)), jnp.int32),
+                push=jnp.asarray(cfg.push_speed > 0))
+        k = jax.random.split(key, 10)
+        u = lambda i, r, shape=(): jax.random.uniform(k[i], shape, minval=r[0], maxval=r[1])  # noqa: E731
+        lo, hi = (int(round(t / cfg.sim_dt)) for t in cfg.action_delay)
+        return Dynamics(
+            friction=u(0, cfg.ground_friction), trunk_mass=u(1, cfg.trunk_added_mass),
+            trunk_com=u(2, (-cfg.trunk_com_offset, cfg.trunk_com_offset), (3,)),
+            link_scale=u(3, cfg.link_mass_scale, (12,)), kp=u(4, cfg.kp_scale), kd=u(5, cfg.kd_scale),
+            strength=u(6, cfg.motor_strength, (12,)), joint_friction=u(7, cfg.joint_friction_scale),
+            armature=u(8, cfg.armature_scale),
+            delay=jax.random.randint(k[9], (), lo, min(hi, n) + 1), push=jnp.asarray(cfg.push_speed > 0))
+
+    def episode_model(self, model: mjx.Model, dyn: Dynamics) -> mjx.Model:
+        """The MJX model with one episode's Dynamics written in (inside the compiled step)."""
+        t, legs = self.trunk_body, jnp.asarray(self.leg_bodies)
+        friction = model.geom_friction.at[jnp.asarray(self.friction_geoms), 0].set(dyn.friction)
+        mass = model.body_mass.at[t].add(dyn.trunk_mass)
+        mass = mass.at[legs].multiply(dyn.link_scale)
+        inertia = model.body_inertia.at[legs].multiply(dyn.link_scale[:, None])
+        ipos = model.body_ipos.at[t].add(dyn.trunk_com)
+        return model.replace(geom_friction=friction, body_mass=mass, body_inertia=inertia,
+                             body_ipos=ipos, dof_frictionloss=model.dof_frictionloss * dyn.joint_friction,
+                             dof_armature=model.dof_armature * dyn.armature)
 
     # -- params -------------------------------------------------------------------------------
     def mj_model_for(self, terrain: terrain_lib.Terrain) -> mujoco.MjModel:
@@ -554,10 +740,10 @@ class Go1Env:
         """The trunk's initial forward speed (m/s) of a fresh episode, 0 or a handover start, from
         `sample_start`'s key: folded in, not split, so that the other draws stay those of a run
         without handover starts."""
-        if self.cfg.start_speed_max <= 0:
+        if self.cfg.start_speed_top <= 0:
             return jnp.zeros(())
         k_on, k_v = jax.random.split(jax.random.fold_in(key, 1))
-        v0 = jax.random.uniform(k_v, maxval=self.cfg.start_speed_max)
+        v0 = jax.random.uniform(k_v, maxval=self.cfg.start_speed_top)
         return jnp.where(jax.random.uniform(k_on) < self.cfg.start_speed_fraction, v0, 0.0)
 
     def reset(self, params: EnvParams, key: jax.Array) -> State:
@@ -593,6 +779,7 @@ class Go1Env:
         # folded in, not split, so that the other draws do not depend on the noise range
         lo = self.cfg.noise_level if self.cfg.noise_level_min is None else self.cfg.noise_level_min
         noise_level = jax.random.uniform(jax.random.fold_in(key, 2), minval=lo, maxval=self.cfg.noise_level)
+        dynamics = self.sample_dynamics(jax.random.fold_in(key, 3))
         obs = self.observe(params, qpos, qvel, command, zeros12, k_obs, noise_level)
         metrics = zero_metrics(())
         return State(
@@ -601,7 +788,8 @@ class Go1Env:
             command=command, heading=jnp.asarray(yaw, jnp.float32), last_action=zeros12,
             last_dof_vel=zeros12, feet_air_time=jnp.zeros(4), last_contact=jnp.zeros(4, bool),
             torques=zeros12, step_count=jnp.zeros((), jnp.int32), tile=tile.astype(jnp.int32),
-            spawn_xy=xy, ep_return=jnp.zeros(()), noise_level=noise_level, key=key, metrics=metrics,
+            spawn_xy=xy, ep_return=jnp.zeros(()), noise_level=noise_level, dynamics=dynamics,
+            key=key, metrics=metrics,
         )
 
     def reset_where(self, params: EnvParams, state: State, mask: jax.Array) -> State:
@@ -633,10 +821,34 @@ class Go1Env:
         return jnp.array([level, column], jnp.int32)
 
     # -- step ---------------------------------------------------------------------------------
-    def pd_torque(self, target, qpos, qvel) -> jax.Array:
-        """tau = Kp (q* - q) - Kd qdot, clipped to the torque limits (legged_gym _compute_torques)."""
-        tau = self.cfg.kp * (target - qpos[7:]) - self.cfg.kd * qvel[6:]
-        return jnp.clip(tau, -self.torque_limit, self.torque_limit)
+    # `step` is `motor_targets`, then per 0.004 s substep `substep_torque` and one physics step,
+    # then `finish_step`. evaluate.py's plain-MuJoCo engine runs the same functions around
+    # mujoco.mj_step, so both engines share the control law, observation, reward and ends.
+
+    def motor_targets(self, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(the clipped action, its PD targets q* = q_default + action_scale * action)."""
+        action = jnp.clip(action, -self.cfg.clip_actions, self.cfg.clip_actions)
+        return action, jnp.asarray(self.default_pose) + self.cfg.action_scale * action
+
+    def substep_torque(self, state: State, target, i, qpos, qvel) -> jax.Array:
+        """Motor torques of substep i of the step after `state`: the last step's targets during the
+        episode's action delay, then the new ones."""
+        previous = jnp.asarray(self.default_pose) + self.cfg.action_scale * state.last_action
+        target = jnp.where(i < state.dynamics.delay, previous, target)
+        return self.pd_torque(target, qpos, qvel, state.dynamics)
+
+    def pd_torque(self, target, qpos, qvel, dyn: Dynamics) -> jax.Array:
+        """tau = strength (Kp (q* - q) - Kd qdot), clipped to strength times the torque limits and,
+        in the direction of motion, to the torque-speed curve (legged_gym _compute_torques plus a
+        motor model): full torque up to full_torque_speed of the speed limit, then linearly to 0."""
+        qd = qvel[6:]
+        tau = dyn.strength * (self.cfg.kp * dyn.kp * (target - qpos[7:]) - self.cfg.kd * dyn.kd * qd)
+        f = self.cfg.full_torque_speed
+        speed = jnp.clip((1.0 - jnp.abs(qd) / self.speed_limit) / (1.0 - f), 0.0, 1.0)
+        limit = dyn.strength * self.torque_limit
+        high = jnp.where(qd > 0, limit * speed, limit)  # largest positive torque
+        low = jnp.where(qd < 0, -limit * speed, -limit)
+        return jnp.clip(tau, low, high)
 
     def geom_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
         """Whether each geom of `geoms` (any shape) touches the terrain (penetration < 0)."""
@@ -646,25 +858,35 @@ class Go1Env:
         hit = (contact.geom[:, :, None] == ids[None, None, :]).any(axis=1) & touching[:, None]
         return hit.any(axis=0).reshape(geoms.shape)
 
+    def contacts(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(feet [4], legs touching with a penalised sphere [4], any trunk sphere []) on the terrain."""
+        return (self.geom_contacts(data, self.foot_geoms),
+                self.geom_contacts(data, self.penalised_geoms).any(axis=-1),
+                self.geom_contacts(data, self.trunk_geoms).any())
+
     def step(self, params: EnvParams, state: State, action: jax.Array) -> State:
         """One 0.02 s policy step: 5 PD substeps of physics, then observation, reward, done."""
+        action, target = self.motor_targets(action)
+        model = self.episode_model(params.model, state.dynamics)
+
+        def substep(data, i):
+            tau = self.substep_torque(state, target, i, data.qpos, data.qvel)
+            return mjx.step(model, data.replace(ctrl=tau)), None
+
+        data, _ = jax.lax.scan(substep, state.data, jnp.arange(self.cfg.n_substeps))
+        return self.finish_step(params, state, action, data, self.contacts(data))
+
+    def finish_step(self, params: EnvParams, state: State, action, data, contacts) -> State:
+        """Everything after the physics of a step: rewards, ends, the next observation, a push when
+        one is due, the auto-reset. data: the physics state after the step (its ctrl the torques
+        of the last substep); contacts: as `contacts` returns them."""
         cfg = self.cfg
-        action = jnp.clip(action, -cfg.clip_actions, cfg.clip_actions)
-        target = jnp.asarray(self.default_pose) + cfg.action_scale * action
-
-        def substep(data, _):
-            tau = self.pd_torque(target, data.qpos, data.qvel)
-            return mjx.step(params.model, data.replace(ctrl=tau)), None
-
-        data, _ = jax.lax.scan(substep, state.data, None, length=cfg.n_substeps)
         tau = data.ctrl  # the torques of the last substep
         qpos, qvel = data.qpos, data.qvel
         rot = quat_to_mat(qpos[3:7])
         lin_vel, ang_vel = rot.T @ qvel[:3], qvel[3:6]
 
-        foot_contact = self.geom_contacts(data, self.foot_geoms)
-        calf_contact = self.geom_contacts(data, self.calf_geoms).any(axis=-1)
-        trunk_contact = self.geom_contacts(data, self.trunk_geoms).any()
+        foot_contact, leg_contact, trunk_contact = contacts
         air_time_now, first_contact, air_time, last_contact = update_air_time(
             state.feet_air_time, state.last_contact, foot_contact, cfg.ctrl_dt)
 
@@ -679,8 +901,12 @@ class Go1Env:
             "torques": reward_torques(tau),
             "dof_acc": reward_dof_acc(state.last_dof_vel, qvel[6:], cfg.ctrl_dt),
             "feet_air_time": reward_feet_air_time(air_time_now, first_contact, command, cfg.air_time_target),
-            "collision": reward_collision(calf_contact),
+            "collision": reward_collision(leg_contact),
             "action_rate": reward_action_rate(state.last_action, action),
+            "dof_pos_limits": reward_dof_pos_limits(qpos[7:], self.soft_lower, self.soft_upper),
+            "dof_vel_limits": reward_dof_vel_limits(qvel[6:], cfg.soft_dof_vel_limit * self.speed_limit),
+            "torque_limits": reward_torque_limits(
+                tau, cfg.soft_torque_limit * self.torque_limit * state.dynamics.strength),
         }
         weighted = {n: v * self.reward_weights[n] for n, v in terms.items()}
         reward = sum(weighted.values())
@@ -698,8 +924,16 @@ class Go1Env:
         truncated = ~terminated & ((step_count >= cfg.max_steps) | off_map)
         done = terminated | truncated
 
-        key, k_obs = jax.random.split(state.key)
+        key, k_obs, k_push = jax.random.split(state.key, 3)
         obs = self.observe(params, qpos, qvel, command, action, k_obs, state.noise_level)
+        # a push (legged_gym): the trunk's horizontal velocity gets a kick every push_interval_s;
+        # it shows in the next step's observation
+        every = max(int(round(cfg.push_interval_s / cfg.ctrl_dt)), 1)
+        due = state.dynamics.push & (step_count % every == 0)
+        kick = jax.random.uniform(k_push, (2,), minval=-1.0, maxval=1.0) * cfg.push_speed
+        if cfg.randomize == "edges":  # full strength, random direction
+            kick = cfg.push_speed * kick / jnp.maximum(jnp.abs(kick).max(), 1e-6)
+        data = data.replace(qvel=qvel.at[:2].add(jnp.where(due & ~done, kick, 0.0)))
         ep_return = state.ep_return + reward
         metrics = {f"reward/{n}": v for n, v in weighted.items()}
         metrics.update({
@@ -726,10 +960,11 @@ class Go1Env:
 # Model building
 # ----------------------------------------------------------------------------------------------
 
+PENALISED = ("hip", "thigh", "knee", "shin")  # a leg's spheres that the collision term counts
 CONTACT_GEOMS = {
     "feet": ("foot",),
-    "legs": ("foot", "knee", "trunk"),
-    "legs_shins": ("foot", "knee", "shin", "trunk"),
+    "legs": ("foot", "knee", "thigh", "hip", "trunk"),
+    "legs_shins": ("foot", "knee", "thigh", "hip", "shin", "trunk"),
 }
 
 
@@ -754,12 +989,14 @@ _DATA_FIELDS = ("qpos", "qvel", "qacc_warmstart", "ctrl", "time")
 _STATE_FIELDS = ("obs", "final_obs", "reward", "terminated", "truncated", "command", "heading",
                  "last_action", "last_dof_vel", "feet_air_time", "last_contact", "torques",
                  "step_count", "tile", "spawn_xy", "ep_return", "noise_level", "key")
+_DYNAMICS_FIELDS = tuple(f.name for f in dataclasses.fields(Dynamics))
 
 
 def compact_state(state: State) -> dict:
     """A State (batched or not) as a small dict of arrays, for checkpoints."""
     out = {f"data.{f}": getattr(state.data, f) for f in _DATA_FIELDS}
     out.update({f: getattr(state, f) for f in _STATE_FIELDS})
+    out.update({f"dynamics.{f}": getattr(state.dynamics, f) for f in _DYNAMICS_FIELDS})
     return out
 
 
@@ -769,7 +1006,9 @@ def expand_state(params: EnvParams, compact: dict) -> State:
     data = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params.data0)
     data = data.replace(**{f: jnp.asarray(compact[f"data.{f}"]) for f in _DATA_FIELDS})
     metrics = zero_metrics((n,))
-    return State(data=data, metrics=metrics, **{f: jnp.asarray(compact[f]) for f in _STATE_FIELDS})
+    dynamics = Dynamics(**{f: jnp.asarray(compact[f"dynamics.{f}"]) for f in _DYNAMICS_FIELDS})
+    return State(data=data, metrics=metrics, dynamics=dynamics,
+                 **{f: jnp.asarray(compact[f]) for f in _STATE_FIELDS})
 
 
 def make_env(cfg: EnvConfig, seed: Optional[int] = None) -> tuple[Go1Env, EnvParams]:

@@ -54,14 +54,21 @@ from go1_env import EnvConfig, EnvError, NUM_ACTIONS, OBS_SIZE
 from terrain import TerrainError
 
 
+# Training length per tier (docs/implementation.md, "Training recipe"), together with the ground and
+# handover starts of go1_env.TIER_GROUND / TIER_START_SPEED: `python ppo_expert.py --speed S` with
+# nothing else trains the shipped expert of tier S.
+TIER_STEPS = {0.5: 100_000_000, 1.5: 100_000_000, 2.5: 100_000_000, 3.5: 100_000_000}
+
+
 @dataclass(frozen=True)
 class Args:
     """Train one speed expert with PPO (defaults: rsl_rl / legged_gym's PPO config)."""
 
     speed: float = 2.5
     """Speed tier to train (m/s): one of 0.5, 1.5, 2.5, 3.5."""
-    total_timesteps: int = 150_000_000
-    """Environment steps to train for (all robots together), rounded up to whole iterations."""
+    total_timesteps: Optional[int] = None
+    """Environment steps to train for (all robots together), rounded up to whole iterations;
+    None = the tier's recipe (TIER_STEPS)."""
     num_envs: int = 8192
     """Parallel robots; must divide by the number of devices and by num_minibatches."""
     num_steps: int = 24
@@ -134,6 +141,8 @@ class Args:
         if any(abs(self.speed - t) < 1e-6 for t in terrain_lib.TIERS):
             tier = terrain_lib.tier_row(self.speed).speed
             object.__setattr__(self, "env", dataclasses.replace(self.env, tier=tier))
+            if self.total_timesteps is None:
+                object.__setattr__(self, "total_timesteps", TIER_STEPS[tier])
 
     @property
     def batch_size(self) -> int:

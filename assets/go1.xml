@@ -7,17 +7,23 @@
     total 12.743 kg.
   - Joint ranges: the paper's Table 3 (Zhang et al., Appl. Sci. 14(19):8697, 2024) (hip +-1.047, thigh -0.663..2.967, calf -2.723..-0.838 rad).
   - Torque limits: 23.7 / 23.7 / 35.55 N m (hip / thigh / calf), the Unitree URDF effort limits.
-  - Armature 0.005 kg m^2 (Playground; about the reflected rotor inertia 1.12e-4 * 6.33^2).
+  - Joint dynamics (docs/implementation.md, "Joint and actuator model"): armature 0.005 kg m^2 at hip
+    and thigh (MuJoCo Playground; about the reflected rotor inertia 1.12e-4 * 6.33^2) and 0.01 at
+    the knee (its extra 1.5:1 reduction: 2.25x), friction loss 0.3 / 0.3 / 1.0 N m (the
+    hardware-validated MJX Go1 of MuJoCo Playground). No joint damping: the PD's Kd stands for it.
 
   Control: the actuators are plain torque motors. The PD law tau = Kp (q* - q) - Kd qdot, clipped to
-  the torque limits, is computed in go1_env.py at every 0.004 s physics step (legged_gym's
-  `_compute_torques`), so the torques are exact and available to the reward.
+  the torque limits and the motors' torque-speed curve, is computed in go1_env.py at every 0.004 s
+  physics step (legged_gym's `_compute_torques`), so the torques are exact and available to the
+  reward.
 
   Collision: only primitive spheres touch the terrain (sphere-heightfield contacts are the cheap
   pair in MJX; capsules cost about 3x more). Geom classes:
     foot  - 4 feet, r 0.023, condim 3 (friction)
     knee  - 4 knees at the calf joint, r 0.025, condim 1
     shin  - 4 mid-calf spheres, r 0.018, condim 1 (switched off by default, see go1_env.py)
+    thigh - 4 mid-thigh spheres, r 0.025, condim 1 (penalised, as knees and shins)
+    hip   - 4 spheres on the hip motors, r 0.046, condim 1 (penalised)
     trunk - 4 spheres under the trunk corners, r 0.05, condim 1 (a touch is a fall)
   Robot geoms have contype 0 / conaffinity 1 and the terrain contype 1 / conaffinity 0, so the
   robot never collides with itself. Visual geoms (group 1) are contype 0 / conaffinity 0.
@@ -31,7 +37,7 @@
 
   <default>
     <geom contype="0" conaffinity="0" condim="1" friction="1.0 0.005 0.0001"/>
-    <joint armature="0.005" damping="0" frictionloss="0"/>
+    <joint armature="0.005" damping="0" frictionloss="0.3"/>
     <motor ctrllimited="true"/>
     <default class="abduction">
       <joint axis="1 0 0" range="-1.047 1.047"/>
@@ -42,7 +48,7 @@
       <motor ctrlrange="-23.7 23.7"/>
     </default>
     <default class="knee">
-      <joint axis="0 1 0" range="-2.723 -0.838"/>
+      <joint axis="0 1 0" range="-2.723 -0.838" armature="0.01" frictionloss="1.0"/>
       <motor ctrlrange="-35.55 35.55"/>
     </default>
     <default class="foot">
@@ -55,6 +61,14 @@
     </default>
     <default class="shin_col">
       <geom type="sphere" size="0.018" pos="0.02 0 -0.12" contype="0" conaffinity="1" condim="1"
+            rgba="0.8 0.3 0.3 0.6" group="3"/>
+    </default>
+    <default class="thigh_col">
+      <geom type="sphere" size="0.025" pos="-0.01 0 -0.1" contype="0" conaffinity="1" condim="1"
+            rgba="0.8 0.3 0.3 0.6" group="3"/>
+    </default>
+    <default class="hip_col">
+      <geom type="sphere" size="0.046" contype="0" conaffinity="1" condim="1"
             rgba="0.8 0.3 0.3 0.6" group="3"/>
     </default>
     <default class="trunk_col">
@@ -88,12 +102,14 @@
                   diaginertia="0.000734064 0.000468438 0.000398719"/>
         <joint name="FR_hip_joint" class="abduction"/>
         <geom class="visual" type="cylinder" size="0.046 0.02" pos="0 -0.045 0" quat="1 1 0 0"/>
+        <geom name="FR_hip" class="hip_col" pos="0 -0.045 0"/>
         <body name="FR_thigh" pos="0 -0.08 0">
           <inertial mass="1.009" pos="-0.00304722 0.019315 -0.0305004"
                     quat="0.65243 -0.0272313 0.0775126 0.753383"
                     diaginertia="0.00478717 0.00460903 0.000709268"/>
           <joint name="FR_thigh_joint" class="hip"/>
           <geom class="visual" type="capsule" size="0.017" fromto="0 0 0 0 0 -0.213"/>
+          <geom name="FR_thigh" class="thigh_col"/>
           <body name="FR_calf" pos="0 0 -0.213">
             <inertial mass="0.195862" pos="0.00429862 0.000976676 -0.146197"
                       quat="0.691246 0.00357467 0.00511118 0.722592"
@@ -114,12 +130,14 @@
                   diaginertia="0.000734064 0.000468438 0.000398719"/>
         <joint name="FL_hip_joint" class="abduction"/>
         <geom class="visual" type="cylinder" size="0.046 0.02" pos="0 0.045 0" quat="1 1 0 0"/>
+        <geom name="FL_hip" class="hip_col" pos="0 0.045 0"/>
         <body name="FL_thigh" pos="0 0.08 0">
           <inertial mass="1.009" pos="-0.00304722 -0.019315 -0.0305004"
                     quat="0.753383 0.0775126 -0.0272313 0.65243"
                     diaginertia="0.00478717 0.00460903 0.000709268"/>
           <joint name="FL_thigh_joint" class="hip"/>
           <geom class="visual" type="capsule" size="0.017" fromto="0 0 0 0 0 -0.213"/>
+          <geom name="FL_thigh" class="thigh_col"/>
           <body name="FL_calf" pos="0 0 -0.213">
             <inertial mass="0.195862" pos="0.00429862 0.000976676 -0.146197"
                       quat="0.691246 0.00357467 0.00511118 0.722592"
@@ -140,12 +158,14 @@
                   diaginertia="0.000734064 0.000468438 0.000398719"/>
         <joint name="RR_hip_joint" class="abduction"/>
         <geom class="visual" type="cylinder" size="0.046 0.02" pos="0 -0.045 0" quat="1 1 0 0"/>
+        <geom name="RR_hip" class="hip_col" pos="0 -0.045 0"/>
         <body name="RR_thigh" pos="0 -0.08 0">
           <inertial mass="1.009" pos="-0.00304722 0.019315 -0.0305004"
                     quat="0.65243 -0.0272313 0.0775126 0.753383"
                     diaginertia="0.00478717 0.00460903 0.000709268"/>
           <joint name="RR_thigh_joint" class="hip"/>
           <geom class="visual" type="capsule" size="0.017" fromto="0 0 0 0 0 -0.213"/>
+          <geom name="RR_thigh" class="thigh_col"/>
           <body name="RR_calf" pos="0 0 -0.213">
             <inertial mass="0.195862" pos="0.00429862 0.000976676 -0.146197"
                       quat="0.691246 0.00357467 0.00511118 0.722592"
@@ -166,12 +186,14 @@
                   diaginertia="0.000734064 0.000468438 0.000398719"/>
         <joint name="RL_hip_joint" class="abduction"/>
         <geom class="visual" type="cylinder" size="0.046 0.02" pos="0 0.045 0" quat="1 1 0 0"/>
+        <geom name="RL_hip" class="hip_col" pos="0 0.045 0"/>
         <body name="RL_thigh" pos="0 0.08 0">
           <inertial mass="1.009" pos="-0.00304722 -0.019315 -0.0305004"
                     quat="0.753383 0.0775126 -0.0272313 0.65243"
                     diaginertia="0.00478717 0.00460903 0.000709268"/>
           <joint name="RL_thigh_joint" class="hip"/>
           <geom class="visual" type="capsule" size="0.017" fromto="0 0 0 0 0 -0.213"/>
+          <geom name="RL_thigh" class="thigh_col"/>
           <body name="RL_calf" pos="0 0 -0.213">
             <inertial mass="0.195862" pos="0.00429862 0.000976676 -0.146197"
                       quat="0.691246 0.00357467 0.00511118 0.722592"
