@@ -581,13 +581,13 @@ class Go1Env:
             return self.nominal_dynamics()
         n = cfg.n_substeps
         if cfg.randomize == "edges":
+            f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
             return Dynamics(
-                friction=jnp.asarray(cfg.ground_friction[0]), trunk_mass=jnp.asarray(cfg.trunk_added_mass[1]),
+                friction=f32(cfg.ground_friction[0]), trunk_mass=f32(cfg.trunk_added_mass[1]),
                 trunk_com=jnp.zeros(3), link_scale=jnp.full(12, cfg.link_mass_scale[1]),
-                kp=jnp.asarray(cfg.kp_scale[0]), kd=jnp.asarray(cfg.kd_scale[0]),
+                kp=f32(cfg.kp_scale[0]), kd=f32(cfg.kd_scale[0]),
                 strength=jnp.full(12, cfg.motor_strength[0]),
-                joint_friction=jnp.asarray(cfg.joint_friction_scale[1]),
-                armature=jnp.asarray(cfg.armature_scale[1]),
+                joint_friction=f32(cfg.joint_friction_scale[1]), armature=f32(cfg.armature_scale[1]),
                 delay=jnp.asarray(int(round(cfg.action_delay[1] / cfg.sim_dt)), jnp.int32),
                 push=jnp.asarray(cfg.push_speed > 0))
         k = jax.random.split(key, 10)

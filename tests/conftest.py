@@ -5,8 +5,10 @@ compiled functions here. Each compiled function is built lazily, on first use, s
 test file compiles only what that file needs.
 
   - `eval_env`: the paper's 7x7 mixed grid (EnvConfig(tier=2.5, terrain=eval)), observation noise
-    off so that observations can be compared with a numpy reference exactly.
-  - `train_env`: the tier-2.5 training grid (EnvConfig(tier=2.5)), with the default noise.
+    and domain randomisation off so that observations and torques can be compared with a numpy
+    reference exactly; every episode from rest.
+  - `train_env`: the tier-2.5 training grid (EnvConfig(tier=2.5)), with the default noise and
+    domain randomisation, every episode from rest (no handover starts).
   - `flat_params`: a 'flat' layout map in the eval env. The flat and eval layouts have the same grid
     and the same (non-train) sampling code, so the eval env's compiled step runs on it unchanged.
 
@@ -96,8 +98,9 @@ def _compile(cfg: go1_env.EnvConfig) -> Compiled:
     )
 
 
-EVAL_CFG = go1_env.EnvConfig(tier=2.5, terrain=terrain_lib.TerrainConfig(layout="eval"), noise_level=0.0)
-TRAIN_CFG = go1_env.EnvConfig(tier=2.5)
+EVAL_CFG = go1_env.EnvConfig(tier=2.5, terrain=terrain_lib.TerrainConfig(layout="eval"), noise_level=0.0,
+                             start_speed_max=0.0, randomize="off")
+TRAIN_CFG = go1_env.EnvConfig(tier=2.5, start_speed_max=0.0)
 
 
 @pytest.fixture(scope="package")

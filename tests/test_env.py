@@ -56,6 +56,8 @@ def _check_state_shapes(state):
     chex.assert_shape([state.feet_air_time, state.last_contact], (N, 4))
     chex.assert_shape([state.command], (N, 3))
     chex.assert_shape([state.tile, state.spawn_xy], (N, 2))
+    chex.assert_shape([state.dynamics.friction, state.dynamics.kp, state.dynamics.delay], (N,))
+    chex.assert_shape([state.dynamics.strength, state.dynamics.link_scale], (N, 12))
     chex.assert_tree_all_finite([state.obs, state.final_obs, state.reward, state.data.qpos])
 
 
@@ -149,8 +151,12 @@ def test_train_reset_and_step(train_env):
 
 def test_handover_starts(train_env):
     """start_speed_max: a share of the fresh episodes (reset and the auto-reset) start with the trunk
-    moving forward along the heading; the other draws are those of the default config."""
+    moving forward along the heading; the other draws are those of a config without them. None is
+    the tier's recipe (TIER_START_SPEED)."""
     n = 64
+    assert go1_env.EnvConfig(tier=2.5).start_speed_max is None
+    assert go1_env.EnvConfig(tier=2.5).start_speed_top == 3.5
+    assert go1_env.EnvConfig(tier=3.5).start_speed_top == 0.0
     cfg = dataclasses.replace(train_env.env.cfg, start_speed_max=2.0, start_speed_fraction=0.5)
     env = go1_env.Go1Env(cfg, train_env.terrain)
     keys = jax.random.split(jax.random.key(11), n)
@@ -356,10 +362,149 @@ def test_pd_torque_is_clipped(eval_env):
     qpos = jnp.concatenate([jnp.zeros(7), jnp.asarray(env.default_pose)])
     qvel = jnp.zeros(18).at[6].set(2.0)
     target = jnp.asarray(env.default_pose).at[0].add(0.1).at[2].add(-5.0)
-    tau = np.asarray(env.pd_torque(target, qpos, qvel))
+    tau = np.asarray(env.pd_torque(target, qpos, qvel, env.nominal_dynamics()))
     assert tau[0] == pytest.approx(20.0 * 0.1 - 0.5 * 2.0, rel=1e-5)
     assert tau[2] == pytest.approx(-35.55)  # -100 N m clipped to the calf limit
     np.testing.assert_allclose(tau[3:], 0.0, atol=1e-6)
+
+
+def test_pd_torque_follows_the_torque_speed_curve(eval_env):
+    """In the direction of motion the torque limit is full up to full_torque_speed of the joint's
+    speed limit, then falls linearly to 0 at the limit; braking torque keeps the full limit; the
+    episode's Kp, Kd and strength factors scale the law and strength the limits."""
+    env = eval_env.env
+    limit, wmax, f = env.torque_limit, env.speed_limit, env.cfg.full_torque_speed
+    assert list(wmax[:3]) == pytest.approx([30.1, 30.1, 20.06])
+    qpos = jnp.concatenate([jnp.zeros(7), jnp.asarray(env.default_pose)])
+    nominal = env.nominal_dynamics()
+
+    def tau(speed_share, push):  # every joint moving at +speed_share of its limit, pushed hard
+        qvel = jnp.zeros(18).at[6:].set(speed_share * wmax)
+        target = jnp.asarray(env.default_pose) + push
+        return np.asarray(env.pd_torque(target, qpos, qvel, nominal))
+
+    np.testing.assert_allclose(tau(0.0, 10.0), limit, rtol=1e-6)  # at rest: the full limit
+    np.testing.assert_allclose(tau(f, 10.0), limit, rtol=1e-5)  # full up to f of the limit
+    np.testing.assert_allclose(tau(0.75, 10.0), limit * (1 - 0.75) / (1 - f), rtol=1e-4)
+    np.testing.assert_allclose(tau(1.0, 10.0), 0.0, atol=1e-5)  # no torque at the speed limit
+    np.testing.assert_allclose(tau(1.2, 10.0), 0.0, atol=1e-5)
+    np.testing.assert_allclose(tau(1.0, -10.0), -limit, rtol=1e-6)  # braking: the full limit
+    np.testing.assert_allclose(tau(-1.0, 10.0), limit, rtol=1e-6)
+    weak = nominal.replace(strength=jnp.full(12, 0.9), kp=jnp.asarray(1.1), kd=jnp.asarray(0.8))
+    qvel = jnp.zeros(18).at[6].set(1.0)
+    target = jnp.asarray(env.default_pose).at[0].add(0.1)
+    got = np.asarray(env.pd_torque(target, qpos, qvel, weak))
+    assert got[0] == pytest.approx(0.9 * (20.0 * 1.1 * 0.1 - 0.5 * 0.8 * 1.0), rel=1e-5)
+    got = np.asarray(env.pd_torque(jnp.asarray(env.default_pose) + 10.0, qpos, jnp.zeros(18), weak))
+    np.testing.assert_allclose(got, 0.9 * limit, rtol=1e-6)
+
+
+def test_substep_torque_keeps_the_last_targets_during_the_delay(eval_env, eval_start):
+    """An episode with a delay of d substeps drives its motors with the last step's targets in
+    substeps 0..d-1 and with the new ones from substep d on."""
+    env = eval_env.env
+    state = jax.tree.map(lambda x: x[0], eval_start[1])
+    state = state.replace(last_action=jnp.full(12, 0.4),
+                          dynamics=state.dynamics.replace(delay=jnp.asarray(2, jnp.int32)))
+    _, target = env.motor_targets(jnp.full(12, -0.4))
+    q, qd = state.data.qpos, state.data.qvel
+    old = env.pd_torque(jnp.asarray(env.default_pose) + 0.25 * 0.4, q, qd, state.dynamics)
+    new = env.pd_torque(target, q, qd, state.dynamics)
+    for i, want in ((0, old), (1, old), (2, new), (4, new)):
+        np.testing.assert_allclose(np.asarray(env.substep_torque(state, target, i, q, qd)), want)
+    assert not np.allclose(np.asarray(old), np.asarray(new))
+
+
+def test_dynamics_draws(train_env, eval_env):
+    """'uniform' draws every field inside its EnvConfig range, independently per episode; 'off' is
+    the nominal robot; 'edges' the harder end of every range, pushes on."""
+    env = train_env.env
+    cfg = env.cfg
+    assert cfg.randomize == "uniform"
+    d = jax.vmap(env.sample_dynamics)(jax.random.split(jax.random.key(0), 512))
+    for field, (lo, hi) in (("friction", cfg.ground_friction), ("trunk_mass", cfg.trunk_added_mass),
+                            ("link_scale", cfg.link_mass_scale), ("kp", cfg.kp_scale),
+                            ("kd", cfg.kd_scale), ("strength", cfg.motor_strength),
+                            ("joint_friction", cfg.joint_friction_scale),
+                            ("armature", cfg.armature_scale)):
+        x = np.asarray(getattr(d, field))
+        assert x.min() >= lo and x.max() <= hi, field
+        assert x.max() - x.min() > 0.8 * (hi - lo), field  # spread over the range
+    com = np.asarray(d.trunk_com)
+    assert np.abs(com).max() <= cfg.trunk_com_offset and com.std(0).min() > 0.02
+    delay = np.asarray(d.delay)
+    assert set(delay.tolist()) == set(range(cfg.n_substeps + 1))  # 0..5 substeps = 0..0.02 s
+    assert np.asarray(d.push).all()
+    assert abs(np.corrcoef(np.asarray(d.friction), np.asarray(d.trunk_mass))[0, 1]) < 0.15
+    # reset draws them per episode
+    state = train_env.reset(train_env.params, _keys(5))
+    assert len(set(np.asarray(state.dynamics.friction).tolist())) == N
+    nominal = eval_env.env.sample_dynamics(jax.random.key(0))
+    chex.assert_trees_all_equal(nominal, eval_env.env.nominal_dynamics())
+    edges = go1_env.Go1Env(dataclasses.replace(cfg, randomize="edges"), train_env.terrain)
+    e = edges.sample_dynamics(jax.random.key(0))
+    assert float(e.friction) == pytest.approx(cfg.ground_friction[0])
+    assert float(e.trunk_mass) == pytest.approx(cfg.trunk_added_mass[1])
+    assert np.all(np.asarray(e.strength) == np.float32(cfg.motor_strength[0]))
+    assert float(e.kp) == pytest.approx(cfg.kp_scale[0]) and int(e.delay) == cfg.n_substeps
+    assert bool(e.push)
+
+
+def test_episode_model_writes_the_dynamics(eval_env, flat_params):
+    """episode_model puts an episode's friction, masses, centre of mass, joint friction and
+    armature into the MJX model, and a heavier, slipperier robot moves differently."""
+    env = eval_env.env
+    m0 = flat_params.model
+    dyn = env.nominal_dynamics().replace(
+        friction=jnp.asarray(0.4), trunk_mass=jnp.asarray(2.0), trunk_com=jnp.array([0.05, 0.0, -0.02]),
+        link_scale=jnp.full(12, 1.1), joint_friction=jnp.asarray(1.2), armature=jnp.asarray(0.9))
+    m = env.episode_model(m0, dyn)
+    t = env.trunk_body
+    assert float(m.body_mass[t]) == pytest.approx(float(m0.body_mass[t]) + 2.0)
+    np.testing.assert_allclose(np.asarray(m.body_ipos[t]), np.asarray(m0.body_ipos[t]) + [0.05, 0.0, -0.02], atol=1e-7)
+    np.testing.assert_allclose(np.asarray(m.body_mass[env.leg_bodies]), 1.1 * np.asarray(m0.body_mass[env.leg_bodies]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m.geom_friction[env.friction_geoms, 0]), 0.4)
+    assert env.friction_geoms.size == 5  # the four feet and the heightfield (MuJoCo uses the max)
+    np.testing.assert_allclose(np.asarray(m.dof_frictionloss[6:]), 1.2 * np.tile([0.3, 0.3, 1.0], 4), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m.dof_armature[6:]), 0.9 * np.tile([0.005, 0.005, 0.01], 4), rtol=1e-6)
+    nominal = env.episode_model(m0, env.nominal_dynamics())
+    for f in ("geom_friction", "body_mass", "body_ipos", "body_inertia", "dof_frictionloss", "dof_armature"):
+        np.testing.assert_array_equal(np.asarray(getattr(nominal, f)), np.asarray(getattr(m0, f)), err_msg=f)
+
+
+def test_pushes_kick_the_trunk_every_interval(train_env):
+    """At every push_interval_s of an episode (and only then) the trunk's horizontal velocity gets
+    a kick within +-push_speed; with pushes off the same step gives no kick."""
+    env = train_env.env
+    every = int(round(env.cfg.push_interval_s / env.cfg.ctrl_dt))
+    state = train_env.reset(train_env.params, _keys(6))
+    on = state.dynamics.replace(push=jnp.ones(N, bool))
+    off = state.dynamics.replace(push=jnp.zeros(N, bool))
+    due = state.replace(step_count=jnp.full(N, every - 1, jnp.int32))
+    a = train_env.step(train_env.params, due.replace(dynamics=on), jnp.zeros((N, 12)))
+    b = train_env.step(train_env.params, due.replace(dynamics=off), jnp.zeros((N, 12)))
+    kick = np.asarray(a.data.qvel[:, :2] - b.data.qvel[:, :2])
+    assert np.abs(kick).max() <= env.cfg.push_speed + 1e-5 and np.abs(kick).min() > 1e-4
+    np.testing.assert_array_equal(np.asarray(a.data.qvel[:, 2:]), np.asarray(b.data.qvel[:, 2:]))
+    early = state.replace(step_count=jnp.full(N, every - 2, jnp.int32))
+    a = train_env.step(train_env.params, early.replace(dynamics=on), jnp.zeros((N, 12)))
+    b = train_env.step(train_env.params, early.replace(dynamics=off), jnp.zeros((N, 12)))
+    np.testing.assert_array_equal(np.asarray(a.data.qvel), np.asarray(b.data.qvel))
+
+
+def test_reward_limit_terms():
+    lower, upper = jnp.array([-1.0, 0.0]), jnp.array([1.0, 2.0])
+    assert float(go1_env.reward_dof_pos_limits(jnp.array([0.0, 1.0]), lower, upper)) == 0.0
+    assert float(go1_env.reward_dof_pos_limits(jnp.array([-1.5, 2.25]), lower, upper)) == pytest.approx(0.75)
+    assert float(go1_env.reward_dof_vel_limits(jnp.array([5.0, -10.5, 30.0]), 10.0)) == pytest.approx(0.5 + 1.0)
+    assert float(go1_env.reward_torque_limits(jnp.array([3.0, -5.0]), jnp.array([4.0, 4.0]))) == pytest.approx(1.0)
+
+
+def test_soft_limits_are_inside_table3(eval_env):
+    env = eval_env.env
+    half = (env.upper_limit - env.lower_limit) / 2
+    np.testing.assert_allclose(env.soft_upper, env.upper_limit - 0.1 * half, rtol=1e-5)
+    np.testing.assert_allclose(env.soft_lower, env.lower_limit + 0.1 * half, rtol=1e-5)
 
 
 def _quat_rpy(roll, pitch, yaw):
@@ -372,7 +517,7 @@ def _quat_rpy(roll, pitch, yaw):
 
 
 def test_geom_contacts_match_mujoco(eval_env, flat_params, flat_terrain):
-    """Which feet, calves and trunk spheres touch the ground, read from MJX contacts by
+    """Which feet, penalised leg spheres and trunk spheres touch the ground, read from MJX contacts by
     geom_contacts, equals plain MuJoCo's contact list for the same poses on flat ground."""
     env = eval_env.env
     home = np.asarray(env.default_pose, np.float64)
@@ -391,7 +536,7 @@ def test_geom_contacts_match_mujoco(eval_env, flat_params, flat_terrain):
     ]
     qpos = np.stack([np.r_[20.0 + k, 20.0, z, _quat_rpy(r, p, y), home] for k, (z, r, p, y) in enumerate(poses)])
 
-    groups = (env.foot_geoms, env.calf_geoms, env.trunk_geoms)
+    groups = (env.foot_geoms, env.penalised_geoms, env.trunk_geoms)
 
     def contacts(q):
         data = mjx.forward(flat_params.model, flat_params.data0.replace(qpos=q))
@@ -408,9 +553,9 @@ def test_geom_contacts_match_mujoco(eval_env, flat_params, flat_terrain):
         touching = {int(c.geom[0] + c.geom[1] - terrain_id) for c in d.contact[:d.ncon] if c.dist < 0}
         for g, arr in zip(groups, got):
             np.testing.assert_array_equal(arr[k], np.isin(g, list(touching)), err_msg=f"pose {k}")
-    feet, calves, trunk = got
-    assert feet[0].all() and not feet[1].any() and not calves[0].any() and not trunk[0].any()
-    assert calves[2].any(axis=-1).all() and not trunk[2].any()
+    feet, legs, trunk = got
+    assert feet[0].all() and not feet[1].any() and not legs[0].any() and not trunk[0].any()
+    assert legs[2].any(axis=-1).all() and not trunk[2].any()
     assert trunk[3].any()
 
 
@@ -527,6 +672,20 @@ def test_check_command_range(eval_env):
         assert "-1.0" in str(e.value) and "3.0" in str(e.value)
 
 
+def test_env_config_rejects_bad_randomisation():
+    """Out-of-range randomisation is refused in one line naming the setting and its range."""
+    for bad, text in ((dict(ground_friction=(-0.1, 1.0)), "--ground-friction (-0.1, 1.0) must lie in [0.01, 5]"),
+                      (dict(push_speed=6.0), "--push-speed 6.0 must lie in [0, 5]"),
+                      (dict(randomize="edges", trunk_added_mass=(-5.0, 2.0)), "--trunk-added-mass")):
+        with pytest.raises(EnvError) as e:
+            go1_env.check_ranges(go1_env.EnvConfig(**bad))
+        assert str(e.value).startswith(text) and "\n" not in str(e.value)
+    for bad, text in ((dict(action_delay=(0.0, 11.0)), "action_delay 11.0 s must lie in [0, 0.02]"),
+                      (dict(action_delay=(0.015, 0.01)), "action_delay (0.015, 0.01): low must not exceed high")):
+        with pytest.raises(EnvError, match=text.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
+            go1_env.EnvConfig(**bad)
+
+
 def test_env_config_rejects_bad_values(flat_terrain):
     with pytest.raises(T.TerrainError):
         go1_env.EnvConfig(tier=2.0)
@@ -559,7 +718,9 @@ def test_terrain_tier_builds_another_rows_ground_only():
     assert fast.terrain == own.terrain
     np.testing.assert_array_equal(T.make_terrain(fast.terrain).heights, T.make_terrain(own.terrain).heights)
     assert fast.commands == T.TABLE2[3.5].command_range and fast.reward_scales == go1_env.TIER_REWARDS[3.5]
-    assert go1_env.EnvConfig(tier=3.5).terrain.tier == 3.5
+    # the tier recipe: the 3.5 m/s expert trains on the 2.5 m/s row unless told its own
+    assert go1_env.EnvConfig(tier=3.5).terrain.tier == 2.5
+    assert go1_env.EnvConfig(tier=3.5, terrain_tier=3.5).terrain.tier == 3.5
     evaluation = go1_env.EnvConfig(tier=3.5, terrain_tier=2.5, terrain=T.TerrainConfig(layout="eval"))
     assert evaluation.terrain == T.TerrainConfig(layout="eval")
 

@@ -51,6 +51,15 @@ def test_joint_ranges_are_table3(model):
             assert tuple(model.jnt_range[j.id]) == pytest.approx((lo, hi), abs=1e-9), j.name
 
 
+def test_joint_dynamics(model):
+    """Armature 0.005 / 0.005 / 0.01 kg m^2 and friction loss 0.3 / 0.3 / 1.0 N m (hip / thigh /
+    knee), no damping (the PD's Kd), on the 12 hinges only."""
+    np.testing.assert_allclose(model.dof_armature[6:], np.tile([0.005, 0.005, 0.01], 4))
+    np.testing.assert_allclose(model.dof_frictionloss[6:], np.tile([0.3, 0.3, 1.0], 4))
+    assert np.all(model.dof_damping == 0.0)
+    assert np.all(model.dof_armature[:6] == 0.0) and np.all(model.dof_frictionloss[:6] == 0.0)
+
+
 def test_default_pose_lies_inside_the_joint_ranges(model):
     q = model.key("home").qpos[7:]
     assert np.all(q > model.jnt_range[1:, 0]) and np.all(q < model.jnt_range[1:, 1])
@@ -74,7 +83,7 @@ def test_asset_geoms_cannot_collide_with_each_other(model):
     assert model.ngeom > 12
     assert np.all(model.geom_contype == 0)
     colliding = np.flatnonzero(model.geom_conaffinity)
-    assert len(colliding) == 16  # 4 feet, 4 knees, 4 shins, 4 trunk spheres
+    assert len(colliding) == 24  # 4 feet, 4 knees, 4 shins, 4 thighs, 4 hips, 4 trunk spheres
     assert np.all(model.geom_type[colliding] == mujoco.mjtGeom.mjGEOM_SPHERE)
 
 
@@ -83,7 +92,7 @@ def _collides(m, g1, g2) -> bool:
 
 
 @pytest.mark.parametrize("contacts, expected", [
-    ("legs", 12), ("legs_shins", 16), ("feet", 4),
+    ("legs", 20), ("legs_shins", 24), ("feet", 4),
 ])
 def test_no_self_collision_and_only_spheres_touch_terrain(eval_terrain, contacts, expected):
     cfg = go1_env.EnvConfig(terrain=eval_terrain.config, contacts=contacts)
@@ -102,6 +111,8 @@ def test_no_self_collision_and_only_spheres_touch_terrain(eval_terrain, contacts
     assert {f"{leg}_foot" for leg in go1_env.LEGS} <= names
     if contacts == "feet":
         assert not any(n.startswith("trunk") or n.endswith("knee") for n in names)
+    else:  # thighs and hips can hit obstacles
+        assert {f"{leg}_{part}" for leg in go1_env.LEGS for part in ("thigh", "hip")} <= names
 
 
 def test_stands_at_default_pose_on_flat_ground(eval_env, flat_params, unbatch):
