@@ -1,6 +1,7 @@
 """Double-DQN speed selector: every 0.4 s it picks the Go1's speed command, and so its expert.
 
-    python ddqn_speed.py    # method 6; method 5: --experts single --expert-speed 2.5
+    python ddqn_speed.py                    # method 6, into runs/ddqn_four
+    python ddqn_speed.py --experts single   # method 5 (the 2.5 m/s expert), into runs/ddqn_single
 
 The upper layer of Zhang et al., "Dual-Layer Reinforcement Learning for Quadruped Robot Locomotion
 and Speed Control in Complex Environments", Appl. Sci. 14(19):8697, 2024 (§2.3, §2.5, Eq. 4): a
@@ -20,8 +21,9 @@ Where this differs from the paper, which gives neither its DQN settings nor its 
     bootstrap. Huber loss, a Polyak-averaged target network, epsilon decaying linearly.
   - The Q-network mirrors the experts' widths (512, 256, 128, ELU): the paper's Figure 2 is not
     legible. Its input is normalised by running statistics saved with it.
-  - Each episode draws its observation-noise scale between none and the experts' training noise
-    (--env.noise-level-min 0), so that the choices hold from exact observations up.
+  - The four-expert selector draws each episode's observation-noise scale between none and the
+    experts' training noise (SELECTOR_RECIPES), so that its choices hold from exact observations
+    up; the single-expert one observes at the training noise throughout.
   - Training runs on four 7x7 maps of the paper's mixed layout, tile difficulty drawn over [0, 1].
 
 Outputs in --out-dir: checkpoint.msgpack (all a --resume needs), selector.msgpack (what evaluation
@@ -67,17 +69,37 @@ from terrain import TERRAIN_TYPES, TIERS, TerrainConfig, TerrainError
 DECISION_STEPS = 20
 """Policy steps (0.02 s) per selector decision: 2.5 Hz, as in the paper."""
 
+SELECTOR_RECIPES = {
+    # method 6: each episode draws its observation-noise scale over [0, 1] x the experts' training
+    # noise, so that the choices hold from exact observations up (docs/implementation.md)
+    "four": {"noise_level_min": 0.0},
+    # method 5 (over the 2.5 m/s expert, --expert-speed's default): every episode observes at the
+    # experts' fixed training noise
+    "single": {"noise_level_min": None},
+}
+"""The env settings of each selector kind's defaults, those of the shipped selector of that kind
+(assets/selectors/<kind>): `python ddqn_speed.py --experts <kind>` alone trains its recipe."""
+
+
+def recipe_env(experts: str) -> EnvConfig:
+    """The selector's environment: the paper's 7x7 mixed layout, no auto-reset and no command
+    curriculum (the selector resets the robots and sets their commands itself), and the settings
+    of the kind's SELECTOR_RECIPES."""
+    return EnvConfig(tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False,
+                     command_curriculum=False, **SELECTOR_RECIPES[experts])
+
 
 @dataclass(frozen=True)
 class Args:
     """Train the speed selector with Double DQN over frozen PPO experts. The defaults are the
-    settings of the shipped four-expert selector (assets/selectors/four)."""
+    recipe of the --experts kind (`recipe`, SELECTOR_RECIPES): `--experts single --help` shows
+    the single-expert selector's."""
 
     experts: Literal["four", "single"] = "four"
     """four: each command runs its own expert (method 6); single: --expert-speed's expert runs
     every command (method 5)."""
     expert_speed: float = 2.5
-    """The expert of --experts single (m/s)."""
+    """The expert of --experts single (m/s); 2.5 is method 5's."""
     expert_dir: str = "assets/experts"
     """Folder with <speed>/policy.msgpack for each expert (ppo_expert.py's --out-dir)."""
     iterations: int = 40
@@ -138,12 +160,11 @@ class Args:
     into --export-dir (for deploy/run_onnx.py, beside ppo_expert.py --export's experts)."""
     export_dir: str = "runs/export"
     """Folder of --export's files."""
-    env: EnvConfig = field(default_factory=lambda: EnvConfig(
-        tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False, command_curriculum=False,
-        noise_level_min=0.0))
+    env: EnvConfig = field(default_factory=lambda: recipe_env("four"))
     """The environment: the paper's 7x7 mixed layout; the selector resets robots itself
     (auto_reset stays off). Each episode's observation noise is drawn between
-    --env.noise-level-min and --env.noise-level times the experts' training noise."""
+    --env.noise-level-min and --env.noise-level times the experts' training noise (None: always
+    --env.noise-level)."""
 
     RANGES: ClassVar[dict[str, tuple[float, float]]] = dict(
         expert_speed=(min(TIERS), max(TIERS)), iterations=(1, 100_000), num_envs=(1, 1_048_576),
@@ -172,6 +193,23 @@ class Args:
         if self.out_dir is not None:
             return Path(self.out_dir)
         return Path(self.resume).parent if self.resume else Path(f"runs/ddqn_{self.experts}")
+
+
+def recipe(experts: str) -> Args:
+    """The defaults of a selector kind: the Args of `python ddqn_speed.py --experts <experts>`."""
+    return Args(experts=experts, env=recipe_env(experts))
+
+
+def experts_flag(argv: Sequence[str]) -> str:
+    """The selector kind a command line asks for (its last --experts), "four" without one; an
+    unknown kind is left for tyro to refuse."""
+    kind = "four"
+    for flag, value in zip(argv, list(argv[1:]) + [""]):
+        if flag.startswith("--experts="):
+            kind = flag.split("=", 1)[1]
+        elif flag == "--experts":
+            kind = value
+    return kind if kind in SELECTOR_RECIPES else "four"
 
 
 def training_map_seeds(first_seed: int, num_maps: int) -> tuple[int, ...]:
@@ -689,7 +727,8 @@ class Selector:
     speeds: tuple[float, ...]  # its experts' speeds: four, or the one expert of --experts single
     trained_over: list  # [{"speed", "sha256"}] of each expert's policy.msgpack
     env_config: dict  # the EnvConfig it trained with, as saved
-    meta: dict  # provenance: commands, devices, commit, wall_time_s, env_steps, iteration, date
+    meta: dict  # provenance: runs (each one's command, commit, device, date, wall_time_s),
+    #             wall_time_s (all runs), env_steps, iteration, map_seeds, date (of the file)
 
 
 def load_selector(path) -> Selector:
@@ -965,9 +1004,15 @@ def changed_flags(obj, default, prefix: str = "--") -> list[str]:
 
 
 def command_line(args: Args) -> str:
-    """The command that runs `args`: python ddqn_speed.py and the flags that differ from the
-    defaults."""
-    return shlex.join(["python", "ddqn_speed.py", *changed_flags(args, Args())])
+    """The command that runs `args`: python ddqn_speed.py, --experts and the flags that differ
+    from that kind's recipe."""
+    kind = [] if args.experts == "four" else ["--experts", args.experts]
+    return shlex.join(["python", "ddqn_speed.py", *kind,
+                       *changed_flags(args, recipe(args.experts))])
+
+
+def utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def git_commit() -> str:
@@ -1014,20 +1059,21 @@ def run_training(args: Args, stop: StopRequest) -> Path:
     experts, actor_hidden, files = load_experts(args.expert_dir, args.speeds)
     trained_over = [{"speed": f["speed"], "sha256": f["sha256"]} for f in files]
     payload = read_checkpoint(args.resume, args, trained_over) if args.resume else None
-    t0 = time.time()
-    command, device, commit = command_line(args), jax.devices()[0].device_kind, git_commit()
-    before = json.loads(payload["meta"]) if payload else {"commands": [], "devices": [],
-                                                          "wall_time_s": 0.0, "env_steps": 0}
+    t0, device = time.time(), jax.devices()[0].device_kind
+    this_run = {"command": command_line(args), "commit": git_commit(), "device": device,
+                "date": utc_now()}
+    before = json.loads(payload["meta"]) if payload else {"runs": [], "wall_time_s": 0.0,
+                                                          "env_steps": 0}
     steps_per_iter = args.num_envs * args.decisions_per_iteration * DECISION_STEPS
     ts, env_steps, on_disk = None, before["env_steps"], None  # on_disk: iteration in out's files
     it = 0
 
     def meta() -> dict:
-        return {"commands": before["commands"] + [command], "devices": before["devices"] + [device],
-                "device": device, "commit": commit,
-                "wall_time_s": round(before["wall_time_s"] + time.time() - t0, 1),
-                "env_steps": env_steps, "iteration": it, "map_seeds": list(args.map_seeds),
-                "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+        """Provenance: every run that trained it (a resume appends one), the wall time of all."""
+        wall = time.time() - t0
+        return {"runs": before["runs"] + [{**this_run, "wall_time_s": round(wall, 1)}],
+                "wall_time_s": round(before["wall_time_s"] + wall, 1), "env_steps": env_steps,
+                "iteration": it, "map_seeds": list(args.map_seeds), "date": utc_now()}
 
     def checkpoint():
         nonlocal on_disk
@@ -1144,7 +1190,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
     try:
-        args = tyro.cli(Args, args=argv)
+        argv = sys.argv[1:] if argv is None else list(argv)
+        args = tyro.cli(Args, args=argv, default=recipe(experts_flag(argv)))
         go1_env.check_ranges(args)
         try:
             terrain_lib.tier_row(args.expert_speed)

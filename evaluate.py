@@ -15,22 +15,31 @@ the grid's first column facing +x (10 s at 3.5 m/s stays on the map). Distance =
 along the initial heading; a fall stops the distance where the robot fell. All routes of all
 methods run as one batch through one compiled rollout, in a few chunks so that progress shows.
 
-An expert's report (`--expert`, and `--track-speed` for all four): speed tracking on flat ground,
-falls on its own training terrain by curriculum level, and falls after a handover start (the trunk
-already moving at 3.5 m/s), all with exact observations and the deterministic policy.
+An expert's report (`--expert`, and `--track-speed` for all four): speed tracking, knee range and
+joint speeds on flat ground, falls on its own training terrain by curriculum level, falls after a
+handover start (the trunk already moving at 3.5 m/s) and falls of the hardest randomised robot
+('edges'), all with exact observations and the deterministic policy.
+
+Two physics engines run every number: MJX (`--engine mjx`, the default), the experts' training
+physics with its single solver iteration, and plain MuJoCo (`--engine mujoco`, `MujocoEngine`):
+`mujoco.mj_step` in C on the same model and maps with a converged solver, as a deployment
+simulator runs it. Both share the control law, observation, rewards, ends and every statistic.
 
 How it differs from the paper: 70 routes per method (10 maps x 7) instead of 10 runs; the robots
 observe with the experts' training sensor noise; Figure 5 shows the table's own route where the two
 methods part, not a step obstacle (docs/implementation.md, "Evaluation").
 
-Outputs under --out: table4.md, table4.json, table4.png (ours beside the paper), breakdown.md
-(distance and falls per terrain type and per tile class), figure4.png (training curves from the
-log.csv files beside the checkpoints), figure5.png (rendered frames when an offscreen OpenGL is
-available, and speed and command along that route), speed_tracking.md/.json (--track-speed).
+Outputs under --out (by default results/, and results/mujoco/ for the plain-MuJoCo engine):
+table4.md, table4.json, table4.png (ours beside the paper), breakdown.md (distance and falls per
+terrain type and per tile class), figure4.png (training curves from the log.csv files beside the
+checkpoints), figure5.png (rendered frames when an offscreen OpenGL is available, and speed and
+command along that route), speed_tracking.md/.json (--track-speed). Each table's header and json
+name the engine and its solver settings.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import datetime
@@ -44,10 +53,11 @@ import sys
 import tempfile
 import textwrap
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Callable, ClassVar, Optional, Sequence
+from typing import Callable, ClassVar, Literal, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -91,8 +101,15 @@ class Args:
     episodes: int = 7
     """Routes per map: a robot starts on each of the first `episodes` tiles of the grid's first
     column."""
-    out: str = "results"
-    """Folder for the tables and figures (made when they are written)."""
+    out: Optional[str] = None
+    """Folder for the tables and figures (made when they are written); None = results/ for the MJX
+    engine, results/mujoco/ for the plain-MuJoCo one."""
+    engine: Literal["mjx", "mujoco"] = "mjx"
+    """Physics of every rollout (Table 4 and the expert report): 'mjx', the experts' training
+    physics (1 solver iteration); 'mujoco', plain MuJoCo's mj_step with a converged solver
+    (MUJOCO_ITERATIONS), as a deployment simulator runs it."""
+    workers: Optional[int] = None
+    """Threads that step the plain-MuJoCo engine's robots; None = one per CPU core."""
     expert_dir: str = "assets/experts"
     """Folder with <speed>/policy.msgpack for the four experts (and their log.csv for Figure 4)."""
     selector_four: str = "assets/selectors/four/selector.msgpack"
@@ -127,18 +144,19 @@ class Args:
     RANGES: ClassVar[dict] = dict(
         seeds=(min(terrain_lib.EVAL_SEEDS), 2**31 - 1), methods=(1, 6), episodes=(1, 7),
         expert_episodes=(1, 65536), chunks=(1, 25), noise_level=(0.0, 10.0),
-        noise_seed=(0, 2**31 - 1), difficulty=(0.0, 1.0))
+        noise_seed=(0, 2**31 - 1), difficulty=(0.0, 1.0), workers=(1, 1024))
 
 
 def eval_env_config(noise_level: float = 1.0,
                     difficulty: tuple[float, float] = (0.0, 1.0)) -> EnvConfig:
-    """The evaluation env: eval layout, the training sensor noise and tile difficulty drawn over
-    [0, 1] by default, no auto-reset, facing +x at the tile centre."""
+    """The evaluation env: eval layout, the nominal robot (no domain randomisation, no pushes),
+    the training sensor noise and tile difficulty drawn over [0, 1] by default, no auto-reset,
+    facing +x at the tile centre."""
     terrain = TerrainConfig(layout="eval", seed=terrain_lib.EVAL_SEEDS[0],
                             eval_difficulty=tuple(difficulty))
     return EnvConfig(tier=3.5, terrain=terrain, noise_level=noise_level, auto_reset=False,
                      random_heading=False, spawn_jitter=0.0, curriculum=False,
-                     command_curriculum=False)
+                     command_curriculum=False, randomize="off")
 
 
 def decisions_per_episode(cfg: EnvConfig) -> int:
@@ -190,13 +208,17 @@ def over_maps(fn, robot_axes, map_axes=None):
 
 def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
                  chunk_decisions: int, noise_seed: int = 0,
-                 command_rule: Optional[Callable] = None):
-    """Compiled (start, chunk): start(params) -> Walk places the robots; chunk(params, experts,
-    sels, walk) -> (walk, trace) runs `chunk_decisions` decisions.
+                 command_rule: Optional[Callable] = None,
+                 engine: Optional[MujocoEngine] = None):
+    """(start, chunk): start(params) -> Walk places the robots; chunk(params, experts, sels,
+    walk) -> (walk, trace) runs `chunk_decisions` decisions.
 
     q_hidden: the widths of each selector in `sels` ("single", "four"). command_rule(params,
     state) -> [maps, R] tier index, optional: where it is >= 0 it replaces the robot's command at
-    each decision (`scripts/rule_commands.py` drives robots by terrain type)."""
+    each decision (`scripts/rule_commands.py` drives robots by terrain type). engine: None = MJX,
+    the whole chunk one compiled function; a MujocoEngine = plain MuJoCo, a host loop over the
+    policy steps. Both run the same decisions (`decide`), actions (`act`) and bookkeeping
+    (`record`)."""
     speeds = jnp.asarray(TIERS)
     fixed, sel, exp = (jnp.asarray(x) for x in (plan.fixed, plan.selector, plan.expert))
 
@@ -221,40 +243,65 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
         keys = jax.vmap(lambda m: jax.vmap(lambda r: key_of(m, r))(routes))(jnp.arange(n_maps))
         return jax.vmap(lambda p, k: jax.vmap(one, (None, 0, 0))(p, routes, k))(params, keys)
 
-    step = over_maps(env.step, (None, 0, 0))
     type_under = over_maps(env.tile_type_under, (None, 0))
     set_command = over_maps(env.set_command, (0, 0), (0, 0))
 
-    @jax.jit
-    def chunk(params, experts, sels, walk: Walk):
-        def decision(walk: Walk, _):
-            choice = jax.vmap(lambda o: choose(sels, o))(walk.state.obs)  # [M, R]
-            if command_rule is not None:
-                ruled = command_rule(params, walk.state)
-                choice = jnp.where(ruled >= 0, ruled, choice)
-            walk = walk.replace(state=set_command(walk.state, speeds[choice]))
-            which = jnp.where(exp >= 0, exp, choice)
+    def decide(params, sels, walk: Walk) -> tuple[Walk, jax.Array]:
+        """A decision: each robot's command (fixed, the selector's or the rule's) is set, and the
+        expert that runs it until the next decision is returned, [maps, R] tier index."""
+        choice = jax.vmap(lambda o: choose(sels, o))(walk.state.obs)  # [M, R]
+        if command_rule is not None:
+            ruled = command_rule(params, walk.state)
+            choice = jnp.where(ruled >= 0, ruled, choice)
+        walk = walk.replace(state=set_command(walk.state, speeds[choice]))
+        return walk, jnp.where(exp >= 0, exp, choice)
 
-            def substep(walk: Walk, _):
-                state, alive = walk.state, walk.alive
-                act = jax.vmap(partial(ddqn_speed.stacked_action, actor_hidden, experts))(
-                    which, state.obs)
-                before = state.data.qpos[..., :2]
-                kind = type_under(params, before)
-                new = step(params, state, act)
-                dx = jnp.where(alive, new.data.qpos[..., 0] - before[..., 0], 0.0)
-                by_type = walk.by_type + jax.nn.one_hot(kind, len(TERRAIN_TYPES)) * dx[..., None]
-                fell = walk.fell | (alive & new.terminated)
-                alive = alive & ~(new.terminated | new.truncated)
-                trace = {"qpos": new.data.qpos, "command": new.command[..., 0],
-                         "speed": new.metrics["speed/forward"], "alive": alive, "fell": fell}
-                return Walk(state=new, alive=alive, fell=fell, by_type=by_type), trace
+    def act(experts, which, obs):  # [M, R, 235] -> [M, R, 12], each robot by its expert
+        return jax.vmap(partial(ddqn_speed.stacked_action, actor_hidden, experts))(which, obs)
 
-            return jax.lax.scan(substep, walk, None, length=ddqn_speed.DECISION_STEPS)
+    def record(params, walk: Walk, new: go1_env.State) -> tuple[Walk, dict]:
+        """The bookkeeping of one policy step from walk.state to `new`: metres walked on each
+        terrain type, falls, who still walks, and the step's trace."""
+        alive = walk.alive
+        before = walk.state.data.qpos[..., :2]
+        kind = type_under(params, before)
+        dx = jnp.where(alive, new.data.qpos[..., 0] - before[..., 0], 0.0)
+        by_type = walk.by_type + jax.nn.one_hot(kind, len(TERRAIN_TYPES)) * dx[..., None]
+        fell = walk.fell | (alive & new.terminated)
+        alive = alive & ~(new.terminated | new.truncated)
+        trace = {"qpos": new.data.qpos, "command": new.command[..., 0],
+                 "speed": new.metrics["speed/forward"], "alive": alive, "fell": fell}
+        return Walk(state=new, alive=alive, fell=fell, by_type=by_type), trace
 
-        walk, trace = jax.lax.scan(decision, walk, None, length=chunk_decisions)
-        trace = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)  # [steps, M, R, ...]
-        return walk, trace
+    if engine is None:
+        step = over_maps(env.step, (None, 0, 0))
+
+        @jax.jit
+        def chunk(params, experts, sels, walk: Walk):
+            def decision(walk: Walk, _):
+                walk, which = decide(params, sels, walk)
+
+                def policy_step(walk: Walk, _):
+                    new = step(params, walk.state, act(experts, which, walk.state.obs))
+                    return record(params, walk, new)
+
+                return jax.lax.scan(policy_step, walk, None, length=ddqn_speed.DECISION_STEPS)
+
+            walk, trace = jax.lax.scan(decision, walk, None, length=chunk_decisions)
+            # [steps, M, R, ...]
+            return walk, jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)
+    else:
+        decide_jit, act_jit, record_jit = jax.jit(decide), jax.jit(act), jax.jit(record)
+
+        def chunk(params, experts, sels, walk: Walk):
+            traces = []
+            for _ in range(chunk_decisions):
+                walk, which = decide_jit(params, sels, walk)
+                for _ in range(ddqn_speed.DECISION_STEPS):
+                    new = engine.step(params, walk.state, act_jit(experts, which, walk.state.obs))
+                    walk, trace = record_jit(params, walk, new)
+                    traces.append(jax.device_get(trace))
+            return walk, {k: np.stack([t[k] for t in traces]) for k in traces[0]}
 
     def start(params) -> Walk:
         state = init(params)
@@ -279,14 +326,14 @@ def eval_maps(cfg: EnvConfig, seeds) -> tuple[go1_env.Go1Env, go1_env.EnvParams,
 
 
 def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hidden: dict,
-                chunks: int, noise_seed: int = 0,
-                command_rule: Optional[Callable] = None) -> tuple[Walk, dict]:
-    """All routes of `plan` for one episode, in `chunks` compiled calls with progress between
-    them. Returns the final Walk and the trace [T, maps, R, ...] on the host, with the spawn
-    points' x as trace["start_x"] [maps, R]."""
+                chunks: int, noise_seed: int = 0, command_rule: Optional[Callable] = None,
+                engine: Optional[MujocoEngine] = None) -> tuple[Walk, dict]:
+    """All routes of `plan` for one episode, in `chunks` calls with progress between them, in MJX
+    or (engine) plain MuJoCo. Returns the final Walk and the trace [T, maps, R, ...] on the host,
+    with the spawn points' x as trace["start_x"] [maps, R]."""
     decisions = decisions_per_episode(env.cfg)
     start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, decisions // chunks,
-                                noise_seed, command_rule)
+                                noise_seed, command_rule, engine)
     walk = start(params)
     start_x = np.asarray(walk.state.data.qpos[..., 0])
     traces = []
@@ -295,10 +342,138 @@ def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hi
         walk, trace = chunk(params, experts, sels, walk)
         traces.append(jax.device_get(trace))
         done = (c + 1) * (decisions // chunks) * ddqn_speed.DECISION_STEPS * env.cfg.ctrl_dt
-        print(f"  simulated {done:4.1f} s of {env.cfg.episode_length_s:g} s "
-              f"({time.time() - t:.1f} s{' incl. compile' if c == 0 else ''})", flush=True)
+        print_progress(done, env.cfg.episode_length_s, time.time() - t, first=c == 0)
     trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
     return jax.device_get(walk), {**trace, "start_x": start_x}
+
+
+def print_progress(done_s: float, total_s: float, wall_s: float, first: bool) -> None:
+    """'  simulated 2.0 s of 10 s (3.1 s)': simulated time so far and the wall time of the part
+    since the last line."""
+    print(f"  simulated {done_s:4.1f} s of {total_s:g} s "
+          f"({wall_s:.1f} s{' incl. compile' if first else ''})", flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# The plain-MuJoCo engine
+# ----------------------------------------------------------------------------------------------
+
+MUJOCO_ITERATIONS = 100
+"""Constraint-solver iterations of the plain-MuJoCo engine (MJX, as the experts trained: 1)."""
+MUJOCO_LS_ITERATIONS = 50
+"""Its line-search iterations (MJX: 5). With these the solver converges, as in a deployment
+simulator (deploy/run_onnx.py uses the same): MuJoCo's C collider makes up to 6 contacts per
+foot on a heightfield where MJX makes at most 4, and one iteration leaves the contact forces
+depending on that set."""
+
+
+def engine_info(engine: str, model: mujoco.MjModel) -> dict:
+    """The physics of a run, for every table's header and json: the engine and its solver
+    settings (model: the env's MuJoCo model, whose options MJX runs with)."""
+    if engine == "mujoco":
+        return {"engine": "mujoco", "physics": f"plain MuJoCo {mujoco.__version__} (mj_step)",
+                "solver_iterations": MUJOCO_ITERATIONS, "ls_iterations": MUJOCO_LS_ITERATIONS}
+    return {"engine": "mjx", "physics": f"MuJoCo MJX {mujoco.__version__} (impl jax)",
+            "solver_iterations": int(model.opt.iterations),
+            "ls_iterations": int(model.opt.ls_iterations)}
+
+
+def physics_text(info: dict) -> str:
+    """engine_info in words: '<physics>, 100 solver iterations, 50 line-search iterations'."""
+    n, ls = info["solver_iterations"], info["ls_iterations"]
+    return (f"{info['physics']}, {n} solver iteration{'s' * (n != 1)}, {ls} line-search "
+            f"iteration{'s' * (ls != 1)}")
+
+
+class MujocoEngine:
+    """Plain MuJoCo in place of MJX for a batch of robots [maps, R]: `step` is Go1Env.step with
+    mjx.step replaced by mujoco.mj_step, on go1.xml and each map's heightfield
+    (`env.mj_model_for`) with a converged solver (MUJOCO_ITERATIONS). One MjData per robot.
+
+    Everything but the physics and the contact test is the env's own JAX code, vmapped over maps
+    and robots and jitted, run on host arrays: `motor_targets`, per 0.004 s substep
+    `substep_torque` for all robots, then `mj_step` of every robot (`workers` threads over chunks
+    of robots: mj_step releases the GIL), and `finish_step` with the MjData's qpos / qvel, the
+    last substep's torques and the terrain contacts of MjData.contact. Each step first copies the
+    State's qpos / qvel into the MjData, so resets and pushes of finish_step carry over. Domain
+    randomisation would need an MjModel per robot, which is not built: the env must have
+    randomize='off'."""
+
+    def __init__(self, env: go1_env.Go1Env, terrains, robots: int,
+                 workers: Optional[int] = None):
+        if env.cfg.randomize != "off":
+            raise EnvError(f"the plain-MuJoCo engine runs the nominal robot only (randomize 'off'),"
+                           f" not randomize '{env.cfg.randomize}': it has one MjModel per map")
+        self.env, self.robots = env, robots
+        self.models = [env.mj_model_for(t) for t in terrains]
+        for m in self.models:
+            m.opt.iterations, m.opt.ls_iterations = MUJOCO_ITERATIONS, MUJOCO_LS_ITERATIONS
+        self.datas = [mujoco.MjData(m) for m in self.models for _ in range(robots)]
+        self.shape = (len(self.models), robots)
+        n, threads = len(self.datas), min(workers or os.cpu_count() or 1, len(self.datas))
+        edges = np.linspace(0, n, threads + 1).astype(int)
+        self.chunks = list(zip(edges[:-1], edges[1:]))  # each thread's robots, flat index
+        hfield = env.mj_model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
+        self.ground = int(np.flatnonzero(hfield)[0])  # the terrain geom
+        self.ngeom = env.mj_model.ngeom
+        self.targets = jax.jit(over_maps(env.motor_targets, (0,)))
+        self.torque = jax.jit(over_maps(env.substep_torque, (0, 0, None, 0, 0),
+                                        (0, 0, None, 0, 0)))
+        self.finish = jax.jit(over_maps(self.finish_one, (None, 0, 0, 0, 0, 0, 0)))
+
+    def finish_one(self, params, state, action, qpos, qvel, tau, touching):
+        """finish_step of one robot from MuJoCo's physics state: qpos, qvel after the step, tau
+        the torques of its last substep, touching [ngeom] the geoms that touch the terrain."""
+        env = self.env
+        contacts = (touching[env.foot_geoms], touching[env.penalised_geoms].any(axis=-1),
+                    touching[env.trunk_geoms].any())
+        data = state.data.replace(qpos=qpos, qvel=qvel, ctrl=tau)
+        return env.finish_step(params, state, action, data, contacts)
+
+    def touching(self, data: mujoco.MjData) -> np.ndarray:
+        """[ngeom] bool: the geoms in contact with the terrain (penetration < 0), as
+        Go1Env.geom_contacts reads MJX's contacts."""
+        con = data.contact
+        pairs = con.geom[con.dist < 0.0]
+        pairs = pairs[(pairs == self.ground).any(axis=1)]
+        out = np.zeros(self.ngeom, bool)
+        out[np.where(pairs[:, 0] == self.ground, pairs[:, 1], pairs[:, 0])] = True
+        return out
+
+    def advance(self, lo: int, hi: int, tau, qpos, qvel, load: bool, touching) -> None:
+        """One physics substep of robots lo..hi-1 (flat index; qpos, qvel [N, ...] read and
+        written in place): with load, first the State's qpos / qvel into their MjData; with
+        touching [N, ngeom], the terrain contacts of this substep."""
+        for n in range(lo, hi):
+            model, data = self.models[n // self.robots], self.datas[n]
+            if load:
+                data.qpos[:], data.qvel[:] = qpos[n], qvel[n]
+            data.ctrl[:] = tau[n]
+            mujoco.mj_step(model, data)
+            qpos[n], qvel[n] = data.qpos, data.qvel
+            if touching is not None:
+                touching[n] = self.touching(data)
+
+    def step(self, params, state: go1_env.State, action) -> go1_env.State:
+        """Go1Env.step of every robot (params: the maps' stacked EnvParams; state, action [maps,
+        R, ...]) in plain MuJoCo."""
+        action, target = self.targets(action)
+        qpos = np.array(state.data.qpos, np.float64)  # [maps, R, nq], as finish_step left them
+        qvel = np.array(state.data.qvel, np.float64)
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  (views: written in place)
+        touching = np.zeros(self.shape + (self.ngeom,), bool)
+        steps = self.env.cfg.n_substeps
+        with ThreadPoolExecutor(len(self.chunks)) as pool:
+            for i in range(steps):
+                tau = np.asarray(self.torque(state, target, np.int32(i), qpos.astype(np.float32),
+                                             qvel.astype(np.float32)), np.float64)
+                contacts = flat(touching) if i == steps - 1 else None
+                jobs = [pool.submit(self.advance, lo, hi, flat(tau), flat(qpos), flat(qvel),
+                                    i == 0, contacts) for lo, hi in self.chunks]
+                for job in jobs:
+                    job.result()
+        return self.finish(params, state, action, qpos.astype(np.float32),
+                           qvel.astype(np.float32), tau.astype(np.float32), touching)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -445,7 +620,8 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
              f"evaluation maps (seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), "
              f"{meta['routes_per_map']} routes per map, observation noise "
              f"{meta['noise_level']:g} x training noise"
-             + difficulty_text(meta["difficulty"]) + ".",
+             + difficulty_text(meta["difficulty"]) + ". Physics: "
+             + physics_text(meta["engine"]) + ".",
              "", *md_head("Method", "Control method", "Paper (m)", "Ours (m)", "Ours - paper (m)",
                           "Falls", "Mean command (m/s)")]
     for m, r in results.items():
@@ -464,7 +640,8 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
     (out / "table4.json").write_text(json.dumps({"meta": meta, "methods": results}, indent=1))
 
     breakdown = ["Distance walked on each terrain type per route (m) and falls that happened on "
-                 "it.", "", *md_head("Method", *TERRAIN_TYPES)]
+                 f"it. Physics: {physics_text(meta['engine'])}.", "",
+                 *md_head("Method", *TERRAIN_TYPES)]
     for m, r in results.items():
         cells = [f"{r['per_type'][t]['distance_per_route']:.1f} m, "
                  f"{r['per_type'][t]['falls']} falls" for t in TERRAIN_TYPES]
@@ -512,7 +689,7 @@ def save_quantized(fig, path: Path) -> None:
     image.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(path, optimize=True)
 
 
-def plot_table(results: dict, path: Path) -> None:
+def plot_table(results: dict, path: Path, engine: dict) -> None:
     plt = pyplot()
     ms = list(results)
     x = np.arange(len(ms))
@@ -520,7 +697,7 @@ def plot_table(results: dict, path: Path) -> None:
     ax.bar(x - 0.2, [PAPER_TABLE4[m] for m in ms], 0.4, color="0.7", label="paper (Isaac Gym)")
     ax.bar(x + 0.2, [results[m]["mean_m"] for m in ms], 0.4,
            yerr=[results[m]["std_over_maps_m"] for m in ms], color="tab:blue", capsize=3,
-           label="ours (MJX)")
+           label=f"ours ({'MJX' if engine['engine'] == 'mjx' else 'plain MuJoCo'})")
     ax.set_xticks(x, [f"{m}" for m in ms])
     ax.set(xlabel="method", ylabel="distance in 10 s (m)", title="Table 4: distance walked in 10 s")
     ax.legend()
@@ -867,13 +1044,15 @@ def env_config_from_dict(saved: dict) -> EnvConfig:
     return EnvConfig(**kwargs)
 
 
-def report_env_config(saved_env: dict, tier: float, layout: str, seed: int) -> EnvConfig:
+def report_env_config(saved_env: dict, tier: float, layout: str, seed: int,
+                      randomize: str = "off") -> EnvConfig:
     """The env of `evaluate_expert`: the expert's own training settings (its terrain_tier too),
-    on `layout`, without noise, resets or curricula, every level open."""
+    on `layout`, without noise, resets or curricula, every level open, the nominal robot unless
+    `randomize` asks for another (EnvConfig.randomize)."""
     own = env_config_from_dict(saved_env)
     cfg = dataclasses.replace(own, tier=tier, noise_level=0.0, noise_level_min=None,
                               auto_reset=False, random_heading=False, curriculum=False,
-                              command_curriculum=False,
+                              command_curriculum=False, randomize=randomize,
                               # EnvConfig sets the train layout's Table 2 row
                               terrain=TerrainConfig(layout=layout, seed=seed))
     if layout == "train":
@@ -882,8 +1061,11 @@ def report_env_config(saved_env: dict, tier: float, layout: str, seed: int) -> E
 
 
 def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "flat",
-                    command: Optional[float] = None, start_speed: float = 0.0) -> dict:
-    """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise).
+                    command: Optional[float] = None, start_speed: float = 0.0,
+                    randomize: str = "off", engine: str = "mjx",
+                    workers: Optional[int] = None) -> dict:
+    """Deterministic rollouts of `episodes` 10 s episodes (one per robot, no noise), in MJX or
+    (engine 'mujoco') plain MuJoCo.
 
     layout 'flat': speed tracking at `command` (default the tier speed) from the first column of
     tiles, facing +x (`first_column_start`); 'train': the expert's own training terrain (its
@@ -891,81 +1073,146 @@ def evaluate_expert(path, episodes: int = 256, seed: int = 0, layout: str = "fla
     and the tier's random commands (or `command`), each robot walking along its level
     (`own_terrain_start`). start_speed > 0: a handover, the trunk already moving forward at that
     speed (m/s) at the start, as when the selector hands a running robot to this expert.
+    randomize: the robot's dynamics ('off' the nominal robot, 'edges' the hardest; MJX only).
     Returns mean forward speed (body frame, over the steps before the episode ended), its spread
     over robots, the fall fraction, the fraction that left the map (an end but not a fall, as in
-    training; both starts leave room for 10 s), and (train layout) the episodes and falls on each
-    terrain level."""
+    training; both starts leave room for 10 s), the shares of the steps walked with all four
+    knees inside Table 3's range and with every joint within its motor's speed limit, the
+    physics (engine_info), and (train layout) the episodes and falls on each terrain level."""
     policy = ppo_expert.load_policy(path)
-    cfg = report_env_config(policy.env_config, policy.tier, layout, seed)
-    env, env_params = go1_env.make_env(cfg)
+    cfg = report_env_config(policy.env_config, policy.tier, layout, seed, randomize)
+    terrain = terrain_lib.make_terrain(cfg.terrain)
+    env = go1_env.Go1Env(cfg, terrain)
+    env_params = env.make_params(terrain)
     vx = policy.tier if command is None else env.check_command(command)
+    knees = np.array([j for j in range(go1_env.NUM_ACTIONS)
+                      if env.mj_model.joint(j + 1).name.endswith("calf_joint")])
 
-    @jax.jit
-    def run(key, actor_params, normalizer):
-        keys = jax.random.split(key, episodes)
-
-        def start(k):
+    def start(key):
+        def one(k):
             k_start, k_reset = jax.random.split(k)
             tile, yaw, vx0 = (own_terrain_start(env, env_params, k_start) if layout == "train"
                               else first_column_start(env, env_params, k_start))
             return env.reset_to(env_params, k_reset, tile, yaw, vx0, v0=start_speed)
 
-        state = jax.vmap(start)(keys)
+        state = jax.vmap(one)(jax.random.split(key, episodes))
         if layout == "flat" or command is not None:
             state = jax.vmap(env.set_command, (0, None))(state, vx)
+        return state
 
-        def body(carry, _):
-            state, walking, fell, speed_sum, steps = carry
-            action = ppo_expert.policy_action(policy.actor_hidden, actor_params, normalizer,
-                                              state.obs)
-            state = jax.vmap(env.step, (None, 0, 0))(env_params, state, action)
-            # an episode ends at a fall or, as in training, where the robot leaves the map (past
-            # that it would walk off the heightfield's edge and drop: not a fall of the policy)
-            fell = fell | (walking & state.terminated)
-            # the steps walked, the one that ended the episode included
-            speed_sum = speed_sum + jnp.where(walking, state.metrics["speed/forward"], 0.0)
-            steps = steps + walking
-            walking = walking & ~(state.terminated | state.truncated)
-            return (state, walking, fell, speed_sum, steps), None
+    def act(actor_params, normalizer, state):
+        return ppo_expert.policy_action(policy.actor_hidden, actor_params, normalizer, state.obs)
 
-        zeros = jnp.zeros(episodes)
-        init = (state, jnp.ones(episodes, bool), jnp.zeros(episodes, bool), zeros, zeros)
-        (state, _, fell, speed_sum, steps), _ = jax.lax.scan(body, init, None, length=cfg.max_steps)
-        left_map = ~fell & (steps < cfg.max_steps)
-        speed = speed_sum / jnp.maximum(steps, 1)
-        return ~fell, left_map, speed, state.command[:, 0], state.tile[:, 0]
+    def tally(t: dict, state: go1_env.State) -> dict:
+        """The counts after a step, of the robots still walking before it (so the step that ended
+        an episode counts). An episode ends at a fall or, as in training, where the robot leaves
+        the map (past that it would walk off the heightfield's edge and drop: not a fall of the
+        policy)."""
+        walking = t["walking"]
+        knee = state.data.qpos[..., 7:][..., knees]
+        in_range = ((knee >= env.lower_limit[knees]) & (knee <= env.upper_limit[knees])).all(-1)
+        slow = (jnp.abs(state.data.qvel[..., 6:]) <= env.speed_limit).all(-1)
+        speed = jnp.where(walking, state.metrics["speed/forward"], 0.0)
+        return {"walking": walking & ~(state.terminated | state.truncated),
+                "fell": t["fell"] | (walking & state.terminated),
+                "speed_sum": t["speed_sum"] + speed,
+                "steps": t["steps"] + walking,
+                "knee_steps": t["knee_steps"] + (walking & in_range),
+                "slow_steps": t["slow_steps"] + (walking & slow)}
 
-    alive, left_map, speed, commands, level = jax.device_get(
-        run(jax.random.PRNGKey(seed), policy.params, policy.normalizer))
+    def tally0(shape) -> dict:
+        zeros = jnp.zeros(shape)
+        return {"walking": jnp.ones(shape, bool), "fell": jnp.zeros(shape, bool),
+                "speed_sum": zeros, "steps": zeros, "knee_steps": zeros, "slow_steps": zeros}
+
+    key = jax.random.PRNGKey(seed)
+    if engine == "mjx":
+        @jax.jit
+        def run(key, actor_params, normalizer):
+            def body(carry, _):
+                state, t = carry
+                state = jax.vmap(env.step, (None, 0, 0))(env_params, state,
+                                                         act(actor_params, normalizer, state))
+                return (state, tally(t, state)), None
+
+            init = (start(key), tally0(episodes))
+            return jax.lax.scan(body, init, None, length=cfg.max_steps)[0]
+
+        state, t = run(key, policy.params, policy.normalizer)
+    else:  # the same starts, actions and counts on a batch of one map
+        sim = MujocoEngine(env, [terrain], episodes, workers)
+        params = stack_params([env_params])
+        state = jax.tree.map(lambda x: x[None], jax.jit(start)(key))
+        t = tally0((1, episodes))
+        act_jit, tally_jit = jax.jit(act), jax.jit(tally)
+        every = int(round(2.0 / cfg.ctrl_dt))  # a progress line per 2 s simulated
+        print(f"  expert {policy.tier} m/s, {layout} ground"
+              f"{', handover' if start_speed > 0 else ''}, plain MuJoCo:", flush=True)
+        t0 = time.time()
+        for i in range(cfg.max_steps):
+            state = sim.step(params, state, act_jit(policy.params, policy.normalizer, state))
+            t = tally_jit(t, state)
+            if (i + 1) % every == 0:
+                print_progress((i + 1) * cfg.ctrl_dt, cfg.episode_length_s, time.time() - t0,
+                               first=i + 1 == every)
+                t0 = time.time()
+        state, t = jax.tree.map(lambda x: x[0], (state, t))
+
+    t, commands, level = jax.device_get((t, state.command[:, 0], state.tile[:, 0]))
+    fell, steps, walked = t["fell"], t["steps"], max(float(t["steps"].sum()), 1.0)
+    speed = t["speed_sum"] / np.maximum(steps, 1)
     out = {"tier": policy.tier, "layout": layout, "episodes": episodes,
-           "start_speed": float(start_speed),
+           "start_speed": float(start_speed), "randomize": randomize,
            "command": float(vx) if layout == "flat" else float(np.mean(commands)),
            "mean_speed": float(speed.mean()), "std_speed": float(speed.std()),
-           "fall_rate": float(1.0 - alive.mean()), "left_map_rate": float(left_map.mean())}
+           "fall_rate": float(fell.mean()),
+           "left_map_rate": float((~fell & (steps < cfg.max_steps)).mean()),
+           "knee_in_range": float(t["knee_steps"].sum() / walked),
+           "joint_speed_ok": float(t["slow_steps"].sum() / walked),
+           "physics": engine_info(engine, env.mj_model)}
     if layout == "train":  # no curriculum and no auto-reset here: each robot stays on its level
         out["terrain_row"] = float(cfg.terrain.tier)  # the Table 2 row it trained on
         levels = range(cfg.terrain.train_levels)
         out["episodes_by_level"] = [int((level == i).sum()) for i in levels]
-        out["falls_by_level"] = [int(((level == i) & ~alive).sum()) for i in levels]
+        out["falls_by_level"] = [int(((level == i) & fell).sum()) for i in levels]
     return out
 
 
-def expert_report(path, episodes: int = 256) -> dict:
-    """The report of an expert: 'flat', speed tracking at the tier speed; 'train', falls on its
-    own training terrain from rest; 'handover', the same starts with the trunk moving at
-    HANDOVER_SPEED and the command the tier speed."""
-    flat = evaluate_expert(path, episodes, layout="flat")
-    return {"flat": flat, "train": evaluate_expert(path, episodes, layout="train"),
-            "handover": evaluate_expert(path, episodes, layout="train", command=flat["tier"],
-                                        start_speed=HANDOVER_SPEED)}
+TARGETS = {"flat_falls": 0.01, "knee_in_range": 0.99, "joint_speed_ok": 0.99, "edges_falls": 0.05}
+"""The expert report's targets: falls on flat ground at the tier speed at most 1%, all four knees
+inside Table 3's range and every joint within its motor's speed limit on at least 99% of the
+steps, falls of the 'edges' robot at most 5% (and the speed: `speed_on_target`)."""
+
+
+def speed_on_target(tier: float, speed: float) -> bool:
+    """Flat-ground speed within 10% of the tier's; for the 3.5 m/s tier, at least 3.0 m/s."""
+    return abs(speed - tier) <= 0.1 * tier if tier < TIERS[-1] else speed >= 3.0
+
+
+def expert_report(path, episodes: int = 256, engine: str = "mjx",
+                  workers: Optional[int] = None) -> dict:
+    """The report of an expert: 'flat', speed tracking, knee range and joint speeds at the tier
+    speed; 'train', falls on its own training terrain from rest; 'handover', the same starts with
+    the trunk moving at HANDOVER_SPEED and the command the tier speed; in MJX also 'edges', flat
+    ground at the tier speed with every randomised range at its harder end and a push at 5 s
+    (the plain-MuJoCo engine has no randomised robots)."""
+    run = partial(evaluate_expert, path, episodes, engine=engine, workers=workers)
+    flat = run(layout="flat")
+    report = {"flat": flat, "train": run(layout="train"),
+              "handover": run(layout="train", command=flat["tier"], start_speed=HANDOVER_SPEED)}
+    if engine == "mjx":
+        report["edges"] = run(layout="flat", randomize="edges")
+    return report
 
 
 def print_expert_report(report: dict, episodes: int) -> None:
     flat, rough, handover = report["flat"], report["train"], report["handover"]
     print(f"expert {flat['tier']} m/s, {episodes} episodes of 10 s, deterministic policy, "
-          "exact observations")
+          f"exact observations; {physics_text(flat['physics'])}")
     print(f"  flat ground, command {flat['command']:.2f} m/s: mean forward speed "
           f"{flat['mean_speed']:.3f} +- {flat['std_speed']:.3f} m/s, falls {flat['fall_rate']:.3f}")
+    print(f"  flat ground: all four knees inside their Table 3 range on {flat['knee_in_range']:.1%}"
+          f" of the steps, every joint within its speed limit on {flat['joint_speed_ok']:.1%}")
     print(f"  own training terrain (Table 2's {rough['terrain_row']} m/s row, all levels): falls "
           f"{rough['fall_rate']:.3f}, mean speed {rough['mean_speed']:.3f} m/s at mean command "
           f"{rough['command']:.2f}")
@@ -974,40 +1221,71 @@ def print_expert_report(report: dict, episodes: int) -> None:
                                                        rough["episodes_by_level"]))))
     print(f"  own training terrain, handover (trunk starting at {HANDOVER_SPEED} m/s, command "
           f"{flat['tier']} m/s): falls {handover['fall_rate']:.3f}", flush=True)
+    if "edges" in report:
+        print(f"  flat ground, the 'edges' robot: falls {report['edges']['fall_rate']:.3f}",
+              flush=True)
 
 
 def speed_report(args: Args, out: Path) -> None:
-    """speed_tracking.md / .json: the report of each of the four experts of --expert-dir."""
-    rows = []
+    """speed_tracking.md / .json: the report of each of the four experts of --expert-dir, in the
+    engine of --engine, with a yes / no per target (TARGETS, speed_on_target)."""
+    reports = []
     for s in TIERS:
         report = expert_report(Path(args.expert_dir) / f"{s}" / "policy.msgpack",
-                               args.expert_episodes)
+                               args.expert_episodes, args.engine, args.workers)
         print_expert_report(report, args.expert_episodes)
-        rows.append((s, report["flat"], report["train"], report["handover"]))
-    levels = " / ".join(str(i) for i in range(len(rows[0][2]["falls_by_level"])))
+        reports.append(report)
+    physics = reports[0]["flat"]["physics"]
+    yes = lambda ok: "yes" if ok else "no"  # noqa: E731
+    levels = " / ".join(str(i) for i in range(len(reports[0]["train"]["falls_by_level"])))
     lines = [f"Speed tracking of the experts: {args.expert_episodes} episodes of 10 s each, "
-             "deterministic policy.", "",
+             f"deterministic policy, exact observations. Physics: {physics_text(physics)}.", "",
              *md_head("Expert", "Flat: commanded (m/s)", "Flat: mean forward speed (m/s)",
-                      "within 10%?", "Own terrain: Table 2 row (m/s)", "Own terrain: falls",
-                      f"falls / episodes on level {levels}",
+                      "within 10%?", "Flat: falls", "<= 1%?", "Flat: knees in range (steps)",
+                      ">= 99%?", "Flat: joint speeds within limits (steps)", ">= 99%?",
+                      "Edges: falls", "<= 5%?", "Own terrain: Table 2 row (m/s)",
+                      "Own terrain: falls", f"falls / episodes on level {levels}",
                       f"Own terrain, handover (starts at {HANDOVER_SPEED} m/s, commanded the tier "
                       "speed): falls")]
-    for s, flat, rough, handover in rows:
-        ok = abs(flat["mean_speed"] - s) <= 0.1 * s if s < 3.5 else flat["mean_speed"] >= 3.0
+    for report in reports:
+        flat, rough, handover = report["flat"], report["train"], report["handover"]
+        s = flat["tier"]
+        if "edges" in report:
+            edges = report["edges"]["fall_rate"]
+            edge_cells = [f"{edges:.1%}", yes(edges <= TARGETS["edges_falls"])]
+        else:
+            edge_cells = ["MJX only", "-"]
         by_level = " / ".join(f"{f}/{n}" for f, n in zip(rough["falls_by_level"],
                                                          rough["episodes_by_level"]))
-        lines.append(f"| {s} | {s} | {flat['mean_speed']:.2f} +- {flat['std_speed']:.2f} | "
-                     f"{'yes' if ok else 'no'} | {rough['terrain_row']:g} | "
-                     f"{rough['fall_rate']:.1%} | {by_level} | {handover['fall_rate']:.1%} |")
-    lines += ["", "Own terrain: the tier's training map, every level, the tier's random commands, "
-              "from rest; its ground is the Table 2 row the expert last trained on (its own "
-              "tier's, unless --env.terrain-tier). Handover: the same starts, but the trunk "
-              f"already moving forward at {HANDOVER_SPEED} m/s and the command the tier's speed, "
-              "as when method 6's selector slows a running robot down."]
+        cells = [f"{s}", f"{s}", f"{flat['mean_speed']:.2f} +- {flat['std_speed']:.2f}",
+                 yes(speed_on_target(s, flat["mean_speed"])),
+                 f"{flat['fall_rate']:.1%}", yes(flat["fall_rate"] <= TARGETS["flat_falls"]),
+                 f"{flat['knee_in_range']:.1%}",
+                 yes(flat["knee_in_range"] >= TARGETS["knee_in_range"]),
+                 f"{flat['joint_speed_ok']:.1%}",
+                 yes(flat["joint_speed_ok"] >= TARGETS["joint_speed_ok"]), *edge_cells,
+                 f"{rough['terrain_row']:g}", f"{rough['fall_rate']:.1%}", by_level,
+                 f"{handover['fall_rate']:.1%}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Flat: the tier's speed command from the first column of the flat map; knees in "
+              "range: the share of the steps walked with all four calf joints inside Table 3's "
+              "range; joint speeds: with every joint's speed within its motor's limit. Edges "
+              "(MJX only: the plain-MuJoCo engine has one nominal model per map): the same walk "
+              "with every randomised range at its harder end (EnvConfig.randomize 'edges': the "
+              "lowest ground friction, the heaviest trunk, the weakest motors, the longest "
+              "action delay) and one full-strength push at 5 s. Own terrain: the tier's training "
+              "map, every level, the tier's random commands, from rest; its ground is the Table 2 "
+              "row the expert last trained on (its own tier's, unless --env.terrain-tier). "
+              f"Handover: the same starts, but the trunk already moving forward at "
+              f"{HANDOVER_SPEED} m/s and the command the tier's speed, as when method 6's "
+              "selector slows a running robot down."]
     out.mkdir(parents=True, exist_ok=True)
     (out / "speed_tracking.md").write_text("\n".join(lines) + "\n")
+    meta = {"engine": physics, "episodes": args.expert_episodes, "targets": TARGETS,
+            "command": command_line(args), "commit": git_commit(),
+            "date": datetime.date.today().isoformat()}
     (out / "speed_tracking.json").write_text(json.dumps(
-        [{"tier": s, "flat": f, "train": r, "handover": h} for s, f, r, h in rows], indent=1))
+        {"meta": meta, "experts": [{"tier": r["flat"]["tier"], **r} for r in reports]}, indent=1))
     print("\n".join(lines))
 
 
@@ -1059,8 +1337,9 @@ def checked_selector(path, speeds: tuple[float, ...], command: str):
 
 
 def evaluate(args: Args) -> dict:
-    """Table 4 (and its breakdown and figures) into args.out; returns the per-method results."""
-    out = Path(args.out)
+    """Table 4 (and its breakdown and figures) into out_dir(args); returns the per-method
+    results."""
+    out = out_dir(args)
     t0 = time.time()
     experts, actor_hidden, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
     checkpoints = {f"expert {f['speed']}": f["sha256"] for f in files}
@@ -1083,10 +1362,15 @@ def evaluate(args: Args) -> dict:
     cfg = eval_env_config(args.noise_level, args.difficulty)
     env, params, terrains = eval_maps(cfg, args.seeds)
     plan = make_plan(args.methods, args.episodes)
+    engine = (MujocoEngine(env, terrains, plan.route.size, args.workers)
+              if args.engine == "mujoco" else None)
+    physics = engine_info(args.engine, env.mj_model)
     print(f"Table 4: methods {list(args.methods)} x {len(args.seeds)} maps x {args.episodes} routes"
-          f" = {plan.route.size * len(args.seeds)} robots, {jax.devices()[0].platform}")
+          f" = {plan.route.size * len(args.seeds)} robots, {jax.devices()[0].platform}; "
+          + physics_text(physics)
+          + (f", {len(engine.chunks)} threads" if engine is not None else ""), flush=True)
     walk, trace = run_rollout(env, plan, params, experts, actor_hidden, sels, q_hidden,
-                              args.chunks, args.noise_seed)
+                              args.chunks, args.noise_seed, engine=engine)
     fell = walk.fell
     dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     xy, walking = trace["qpos"][..., :2], trace["alive"]
@@ -1095,7 +1379,8 @@ def evaluate(args: Args) -> dict:
                         tiles_entered(terrains, xy, walking), args.seeds)
     meta = {"seeds": list(args.seeds), "maps": len(args.seeds), "routes_per_map": args.episodes,
             "methods": list(args.methods), "noise_level": args.noise_level,
-            "difficulty": list(args.difficulty), "device": jax.devices()[0].device_kind,
+            "difficulty": list(args.difficulty), "engine": physics,
+            "device": jax.devices()[0].device_kind,
             "checkpoints": checkpoints, "selector_trained_over_these_experts": same_experts,
             "command": command_line(args),
             "commit": git_commit(), "date": datetime.date.today().isoformat(),
@@ -1105,7 +1390,7 @@ def evaluate(args: Args) -> dict:
     print()
     print(text)
     if args.figures:
-        plot_table(results, out / "table4.png")
+        plot_table(results, out / "table4.png", physics)
         caption = figure5(plan, trace, fell, terrains, args.seeds, cfg.ctrl_dt,
                           out / "figure5.png")
         print(f"figure 5: {caption}")
@@ -1117,12 +1402,37 @@ def evaluate(args: Args) -> dict:
     return results
 
 
+def out_dir(args: Args) -> Path:
+    """--out, by default results/ (MJX) or results/mujoco/ (plain MuJoCo): the two engines'
+    numbers never overwrite each other."""
+    if args.out is not None:
+        return Path(args.out)
+    return Path("results", "mujoco") if args.engine == "mujoco" else Path("results")
+
+
+def tyro_cli(cls, argv: Optional[Sequence[str]]):
+    """tyro.cli, with tyro's own refusals (a value outside a flag's choices, an unknown flag) as
+    one `error: ...` line on stderr, exit 2: tyro draws a box of several lines, of which the
+    first (the title) and everything from the first rule on are left out."""
+    import tyro
+
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(cls, args=argv)
+    except SystemExit as e:
+        if not e.code:  # --help
+            raise
+        lines = [line.strip("│╭╮╰╯ ") for line in box.getvalue().splitlines()[1:]]
+        text = lines[:next((i for i, line in enumerate(lines) if set(line) <= {"─"}), len(lines))]
+        print(f"error: {' '.join(text) or 'invalid command line (see --help)'}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
-    import tyro
-
-    args = tyro.cli(Args, args=argv)
+    args = tyro_cli(Args, argv)
     try:
         go1_env.check_ranges(args)
         if not args.seeds or not args.methods:
@@ -1144,8 +1454,8 @@ def main(args: Args) -> None:
         if args.expert:
             if not Path(args.expert).is_file():
                 raise ddqn_speed.CheckpointError(f"missing expert {args.expert}")
-            print_expert_report(expert_report(args.expert, args.expert_episodes),
-                                args.expert_episodes)
+            print_expert_report(expert_report(args.expert, args.expert_episodes, args.engine,
+                                              args.workers), args.expert_episodes)
         else:
             evaluate(args)
     except CHECKPOINT_ERRORS as e:

@@ -138,13 +138,14 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
 # ----------------------------------------------------------------------------------------------
 
 def env_config(args: Args) -> EnvConfig:
-    """evaluate.py's setting: the eval layout, no resets or curricula, facing +x at the tile
-    centre, one episode the length of the route."""
+    """evaluate.py's setting: the eval layout, the nominal robot (no domain randomisation or
+    pushes), no resets or curricula, facing +x at the tile centre, one episode the length of the
+    route."""
     terrain = TerrainConfig(layout="eval", seed=args.map_seed,
                             eval_difficulty=tuple(args.difficulty))
     return EnvConfig(tier=TIERS[-1], terrain=terrain, noise_level=args.noise_level,
-                     auto_reset=False, random_heading=False, spawn_jitter=0.0, curriculum=False,
-                     command_curriculum=False, episode_length_s=args.seconds)
+                     randomize="off", auto_reset=False, random_heading=False, spawn_jitter=0.0,
+                     curriculum=False, command_curriculum=False, episode_length_s=args.seconds)
 
 
 def load_policies(args: Args):

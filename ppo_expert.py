@@ -8,9 +8,12 @@ Tables 1-2): one expert per speed tier (0.5 / 1.5 / 2.5 / 3.5 m/s), each trained
 of Table 2 (command range, terrain) with the Table 1 rewards. PPO as in rsl_rl v1.0.2 /
 legged_gym (clipped surrogate, clipped value loss, entropy bonus, GAE, adaptive-KL learning rate,
 gradient clipping) in pure JAX. How it differs from the paper, which gives no PPO settings:
-rsl_rl's hyperparameters; a running observation normaliser saved with the policy; per-tier reward
-weights (go1_env.TIER_REWARDS); optional handover starts (--env.start-speed-max) and another
-row's ground (--env.terrain-tier).
+rsl_rl's hyperparameters; a running observation normaliser saved with the policy; a per-tier
+recipe in the defaults: reward weights (go1_env.TIER_REWARDS), the training ground
+(go1_env.TIER_GROUND: the 2.5 m/s row for the 3.5 m/s expert), handover starts
+(go1_env.TIER_START_SPEED: the 0.5 / 1.5 / 2.5 m/s experts start half their episodes already
+running) and the training length (TIER_STEPS). `--speed S` alone trains tier S's recipe;
+--env.terrain-tier, --env.start-speed-max and --total-timesteps override it.
 
 A run folder holds checkpoint.msgpack + envstate.msgpack (what --resume needs), policy.msgpack
 (the light expert that ddqn_speed.py and `python evaluate.py --expert PATH` load), log.csv and
@@ -54,9 +57,9 @@ from go1_env import EnvConfig, EnvError, NUM_ACTIONS, OBS_SIZE
 from terrain import TerrainError
 
 
-# Training length per tier (docs/implementation.md, "Training recipe"), together with the ground and
-# handover starts of go1_env.TIER_GROUND / TIER_START_SPEED: `python ppo_expert.py --speed S` with
-# nothing else trains the shipped expert of tier S.
+# Training length per tier (docs/implementation.md, "How the shipped experts and selectors were
+# made"), together with the ground and handover starts of go1_env.TIER_GROUND / TIER_START_SPEED:
+# `python ppo_expert.py --speed S` with nothing else is the recipe of the shipped expert of tier S.
 TIER_STEPS = {0.5: 100_000_000, 1.5: 100_000_000, 2.5: 100_000_000, 3.5: 100_000_000}
 
 
@@ -357,7 +360,8 @@ class Policy:
     normalizer: Normalizer
     actor_hidden: tuple[int, ...]
     env_config: dict  # the EnvConfig it trained with, as saved (JSON)
-    meta: dict  # provenance: commands, devices, commit, wall_time_s, env_steps, iteration, date
+    meta: dict  # provenance: runs (each one's command, commit, device, date, wall_time_s),
+    #             wall_time_s (all runs), env_steps, iteration, date (of the file)
 
 
 def save_policy(path, tier: float, actor_hidden, actor_params, normalizer: Normalizer,
@@ -689,6 +693,16 @@ def git_commit() -> str:
     return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
+def utc_now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def run_record(command: str, device: str, started: str) -> dict:
+    """A run's entry in its files' meta["runs"] (its wall_time_s is added at each checkpoint):
+    the command line, the commit and card it ran on, and when it started. A resume appends one."""
+    return {"command": command, "commit": git_commit(), "device": device, "date": started}
+
+
 def device_name() -> str:
     devices = jax.devices()
     kind = devices[0].device_kind
@@ -830,13 +844,13 @@ def train(args: Args) -> Path:
           f"({n_iters * args.batch_size:,} steps), {mesh.devices.size} device(s) ({device_name()})",
           flush=True)
 
-    t0 = time.monotonic()
+    t0, started = time.monotonic(), utc_now()
     with StopSignals(out) as stop:
         finished, ts = run_in_worker(lambda: init(jax.random.PRNGKey(args.seed), env_params), stop)
         if not finished:
             print("stopped before the initial state existed: nothing written", flush=True)
             os._exit(0)  # the worker is still inside XLA; no checkpoint is due
-        history = {"commands": [], "devices": [], "wall_time_s": 0.0, "env_steps": 0}
+        history = {"runs": [], "wall_time_s": 0.0, "env_steps": 0}
         rows, saved = [], None  # saved: the iteration whose checkpoint is in `out`
         if args.resume:
             payload = read_checkpoint(args.resume, args)
@@ -861,16 +875,15 @@ def train(args: Args) -> Path:
             return ckpt_path
         print(f"initial state ready: iteration {it}, {env_steps:,} env steps "
               f"({time.monotonic() - t0:.1f} s)", flush=True)
-        base_meta = {"commands": history["commands"] + [command_line(args)],
-                     "devices": history["devices"] + [device_name()], "commit": git_commit()}
+        this_run = run_record(command_line(args), device_name(), started)
 
         def checkpoint():
             nonlocal saved
-            wall = history["wall_time_s"] + time.monotonic() - t0
+            wall = time.monotonic() - t0
             save_checkpoint(ckpt_path, args, ts, {
-                **base_meta, "device": device_name(), "wall_time_s": round(wall, 1),
-                "env_steps": env_steps, "iteration": it,
-                "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+                "runs": history["runs"] + [{**this_run, "wall_time_s": round(wall, 1)}],
+                "wall_time_s": round(history["wall_time_s"] + wall, 1),
+                "env_steps": env_steps, "iteration": it, "date": utc_now()})
             if rows:
                 write_csv(out / "log.csv", rows)
                 plot_curve(out / "log.csv", out / "curve.png",
@@ -917,12 +930,12 @@ def train(args: Args) -> Path:
         wrote = saved != it
         if wrote:
             checkpoint()
-        this_run = time.monotonic() - t0
+        wall = time.monotonic() - t0
         how = f"stopped by signal {stop.signum}" if stop.signum is not None else "done"
         files = ", ".join(RUN_FILES if rows else RUN_FILES[:3])
         print(f"{how} at iteration {it}/{n_iters}: {env_steps:,} env steps, "
-              f"{history['wall_time_s'] + this_run:.0f} s of wall clock over all its runs "
-              f"(this one: {this_run:.0f} s); "
+              f"{history['wall_time_s'] + wall:.0f} s of wall clock over all its runs "
+              f"(this one: {wall:.0f} s); "
               + (f"wrote {files} in {out}" if wrote else f"the checkpoint in {out} is current"))
         further = "" if it < n_iters else " (with a larger --total-timesteps)"
         print(f"resume{further}: " + command_line(
@@ -979,7 +992,9 @@ def export_onnx(policy_path, export_dir) -> Path:
     [n, 12], its observation normaliser inside the graph) and expert_<speed>.json with all that a
     runner needs around it (deploy/run_onnx.py): the observation layout and scales, the height
     scan's points, the joint order and default pose, the action scale and clip, the PD gains,
-    the torque limits and the rates."""
+    the torque limits and the motors' torque-speed curve, the joints' friction loss and armature
+    (which MuJoCo applies from assets/go1.xml, so a runner's model must carry them) and the
+    rates."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -1008,9 +1023,12 @@ def export_onnx(policy_path, export_dir) -> Path:
     onnx.checker.check_model(model)
 
     cfg = policy.env_config  # the control settings it trained with; the robot's from its Go1Env
+    # the motor model it trained with (EnvConfig's for a policy whose saved config has none)
+    motor = {k: tuple(cfg[k]) if isinstance(cfg[k], list) else cfg[k]
+             for k in ("motor_speed_limits", "full_torque_speed") if k in cfg}
     flat = terrain_lib.TerrainConfig(layout="flat")
-    env = go1_env.Go1Env(EnvConfig(tier=policy.tier, terrain=flat, contacts=cfg["contacts"]),
-                         terrain_lib.make_terrain(flat))
+    env = go1_env.Go1Env(EnvConfig(tier=policy.tier, terrain=flat, contacts=cfg["contacts"],
+                                   **motor), terrain_lib.make_terrain(flat))
     m, sc = env.mj_model, env.obs_scales
     parts = (  # go1_env.Go1Env.observe's blocks: name, size, scale, what
         ("base_lin_vel", 3, sc["lin_vel"], "trunk linear velocity, trunk frame (m/s)"),
@@ -1038,6 +1056,12 @@ def export_onnx(policy_path, export_dir) -> Path:
         "default_joint_pos": env.default_pose.tolist(),
         "action_scale": cfg["action_scale"], "clip_actions": cfg["clip_actions"],
         "kp": cfg["kp"], "kd": cfg["kd"], "torque_limits": env.torque_limit.tolist(),
+        "motor_speed_limits": env.speed_limit.tolist(),
+        "full_torque_speed": env.cfg.full_torque_speed,
+        "joint_model": {
+            "frictionloss": m.dof_frictionloss[6:].tolist(), "armature": m.dof_armature[6:].tolist(),
+            "where": "assets/go1.xml (N m and kg m^2 per joint): MuJoCo applies them, they are "
+                     "not part of the PD law; a simulator's model must carry them"},
         "policy_dt": cfg["ctrl_dt"], "sim_dt": cfg["sim_dt"],
         "heading": {"gain": cfg["heading_gain"], "max_yaw_rate": cfg["max_yaw_rate"]},
         "spawn_height": cfg["spawn_height"],

@@ -1,17 +1,20 @@
 """Throughput of the Go1 env on the paper's 7x7 terrain: one table, for the GPU machine.
 
-    JAX_DEFAULT_MATMUL_PRECISION=highest python bench/bench_env.py
-    python bench/bench_env.py --contacts legs --envs 64 --steps 10     # a quick look on a CPU
+    JAX_DEFAULT_MATMUL_PRECISION=highest python bench/bench_env.py                 # about a minute
+    JAX_DEFAULT_MATMUL_PRECISION=highest python bench/bench_env.py --contacts legs feet
+    python bench/bench_env.py --num-envs 16 --steps 5 --repeats 1                  # a CPU check
 
 For each collision set and batch size it measures
   - env steps/s: `Go1Env.step` (5 PD substeps, observation with the height scan, rewards,
-    termination, auto-reset) with random actions, vmapped and scanned for --steps policy steps;
-  - the physics floor: the same model, terrain and batch, only the 5 PD substeps of `mjx.step`
-    per policy step (no observation, reward or reset), in policy steps/s;
+    termination, pushes, auto-reset) with random actions, vmapped and scanned for --steps policy
+    steps, the robots' dynamics randomised per episode as in training (--randomize);
+  - the physics floor: the physics part of that step alone, on the same model, terrain, robots
+    and actions: `motor_targets`, the episode's model (`episode_model`), then per substep
+    `substep_torque` and `mjx.step` (no observation, reward, push or reset), in policy steps/s;
   - compile time of the env program, and its device memory from XLA's memory analysis
     (arguments + outputs + temporaries).
 Timings are the median of --repeats calls after one warm-up call, each ended by block_until_ready.
-The table names each collision set's number of robot geoms that touch the terrain.
+The table names each collision set's contact slots (the rows of MJX's contact array per robot).
 """
 
 from __future__ import annotations
@@ -21,9 +24,10 @@ import statistics
 import sys
 import time
 from dataclasses import dataclass
-from typing import ClassVar, Optional, Sequence
+from typing import ClassVar, Literal, Optional, Sequence
 
 import jax
+import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import go1_env  # noqa: E402
@@ -36,22 +40,22 @@ from mujoco import mjx  # noqa: E402
 class Args:
     """Measure the env's throughput per collision set and batch size."""
 
-    contacts: tuple[str, ...] = ("legs", "feet", "legs_shins")
-    """Collision sets to measure (go1_env.CONTACT_GEOMS)."""
-    envs: tuple[int, ...] = (1024, 4096, 8192, 16384)
-    """Batch sizes (robots) for the first collision set; the others run at --other-envs only."""
-    other_envs: int = 8192
-    """Batch size (robots) for the collision sets after the first."""
-    physics_envs: tuple[int, ...] = (8192,)
-    """Batch sizes at which the physics floor is measured too (each is one more compile)."""
+    contacts: tuple[str, ...] = ("legs",)
+    """Collision sets to measure (go1_env.CONTACT_GEOMS); `--contacts legs feet` adds the feet-only
+    set for comparison (about as long again)."""
+    num_envs: tuple[int, ...] = (8192,)
+    """Batch sizes (robots), each measured for every collision set."""
+    randomize: Literal["uniform", "off", "edges"] = "uniform"
+    """The robots' domain randomisation (EnvConfig.randomize): 'uniform' is training's, 'off' the
+    nominal robot of evaluation."""
+    physics_floor: bool = True
+    """Also measure the physics floor (one more compile per row); --no-physics-floor skips it."""
     steps: int = 50
     """Policy steps (0.02 s each) per timed call."""
     repeats: int = 2
     """Timed calls per measurement (after one warm-up)."""
 
-    RANGES: ClassVar[dict] = dict(envs=(1, 1_048_576), other_envs=(1, 1_048_576),
-                                  physics_envs=(1, 1_048_576), steps=(1, 100_000),
-                                  repeats=(1, 1000))
+    RANGES: ClassVar[dict] = dict(num_envs=(1, 1_048_576), steps=(1, 100_000), repeats=(1, 1000))
 
 
 def time_call(fn, *args, repeats: int) -> float:
@@ -64,75 +68,77 @@ def time_call(fn, *args, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_one(contacts: str, n: int, steps: int, repeats: int, physics: bool) -> dict:
-    cfg = EnvConfig(tier=2.5, contacts=contacts, terrain=TerrainConfig(layout="eval", seed=0))
+def bench_one(args: Args, contacts: str, n: int) -> dict:
+    cfg = EnvConfig(tier=2.5, contacts=contacts, randomize=args.randomize,
+                    terrain=TerrainConfig(layout="eval", seed=0))
     env, params = go1_env.make_env(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     state = jax.jit(jax.vmap(env.reset, (None, 0)))(params, keys)
     step = jax.vmap(env.step, (None, 0, 0))
 
-    def env_run(params, state, key):
-        def body(state, k):
-            return step(params, state, jax.random.normal(k, (n, NUM_ACTIONS))), None
-        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return state
+    def physics(params, state, action):
+        """`Go1Env.step` up to `finish_step`: the targets, the episode's model, the substeps."""
+        action, target = env.motor_targets(action)
+        model = env.episode_model(params.model, state.dynamics)
 
-    def physics_run(params, data, key):
-        def substeps(data, target):
-            def sub(d, _):
-                tau = env.pd_torque(target, d.qpos, d.qvel)
-                return mjx.step(params.model, d.replace(ctrl=tau)), None
-            return jax.lax.scan(sub, data, None, length=cfg.n_substeps)[0]
+        def substep(data, i):
+            tau = env.substep_torque(state, target, i, data.qpos, data.qvel)
+            return mjx.step(model, data.replace(ctrl=tau)), None
 
-        def body(data, k):
-            target = env.default_pose + cfg.action_scale * jax.random.normal(k, (n, NUM_ACTIONS))
-            return jax.vmap(substeps)(data, target), None
-        data, _ = jax.lax.scan(body, data, jax.random.split(key, steps))
-        return data
+        data, _ = jax.lax.scan(substep, state.data, jnp.arange(cfg.n_substeps))
+        return state.replace(data=data, last_action=action)
+
+    def run(step_fn):
+        def program(params, state, key):
+            def body(state, k):
+                return step_fn(params, state, jax.random.normal(k, (n, NUM_ACTIONS))), None
+            return jax.lax.scan(body, state, jax.random.split(key, args.steps))[0]
+        return program
 
     key = jax.random.PRNGKey(1)
     t = time.perf_counter()
-    env_c = jax.jit(env_run).lower(params, state, key).compile()
+    env_c = jax.jit(run(step)).lower(params, state, key).compile()
     compile_s = time.perf_counter() - t
     mem = env_c.memory_analysis()
     mem_gib = None
     if mem is not None:
         total = mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
         mem_gib = total / 2**30
-    env_s = time_call(env_c, params, state, key, repeats=repeats)
+    env_s = time_call(env_c, params, state, key, repeats=args.repeats)
     phys_s = None
-    if physics:
-        phys_c = jax.jit(physics_run).lower(params, state.data, key).compile()
-        phys_s = time_call(phys_c, params, state.data, key, repeats=repeats)
-    touching = int((env.mj_model.geom_conaffinity > 0).sum())  # the terrain has conaffinity 0
-    return dict(contacts=contacts, envs=n, geoms=touching, env_sps=n * steps / env_s,
-                phys_sps=n * steps / phys_s if phys_s else None, compile_s=compile_s,
+    if args.physics_floor:
+        phys_c = jax.jit(run(jax.vmap(physics, (None, 0, 0)))).lower(params, state, key).compile()
+        phys_s = time_call(phys_c, params, state, key, repeats=args.repeats)
+    slots = int(params.data0._impl.contact.dist.shape[0])  # MJX-JAX's contacts, as Go1Env reads them
+    return dict(contacts=contacts, envs=n, slots=slots, env_sps=n * args.steps / env_s,
+                phys_sps=n * args.steps / phys_s if phys_s else None, compile_s=compile_s,
                 mem_gib=mem_gib)
 
 
 def main(args: Args) -> None:
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, "
-          f"matmul precision {jax.config.jax_default_matmul_precision}", flush=True)
+          f"matmul precision {jax.config.jax_default_matmul_precision}, "
+          f"randomize {args.randomize}", flush=True)
     rows = []
-    for i, contacts in enumerate(args.contacts):
-        for n in (args.envs if i == 0 else (args.other_envs,)):
-            r = bench_one(contacts, n, args.steps, args.repeats, n in args.physics_envs)
+    for contacts in args.contacts:
+        for n in args.num_envs:
+            r = bench_one(args, contacts, n)
             rows.append(r)
-            print(f"  {contacts:10s} {n:6d} envs: env {r['env_sps']:>10,.0f} steps/s, physics "
+            print(f"  {contacts:10s} {n:7d} envs: env {r['env_sps']:>10,.0f} steps/s, physics "
                   f"{r['phys_sps'] or 0:>10,.0f}, compile {r['compile_s']:.1f} s", flush=True)
-    print("\n| collision set | geoms on the terrain | envs | env steps/s | "
-          "physics floor (policy steps/s) | "
-          "env / floor | env compile (s) | env memory (GiB) |")
+    print("\n| card | collision set (slots) | envs | env steps/s | physics floor | env / floor | "
+          "compile (s) | memory (GiB) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         mem = f"{r['mem_gib']:.2f}" if r["mem_gib"] is not None else "n/a"
         phys = f"{r['phys_sps']:,.0f}" if r["phys_sps"] else "-"
         ratio = f"{r['env_sps'] / r['phys_sps']:.2f}" if r["phys_sps"] else "-"
-        print(f"| {r['contacts']} | {r['geoms']} | {r['envs']:,} | {r['env_sps']:,.0f} | {phys} | "
-              f"{ratio} | {r['compile_s']:.1f} | {mem} |")
-    print(f"\n{dev.device_kind}, {args.steps} policy steps per call (5 physics substeps each), "
-          f"median of {args.repeats} calls after a warm-up, random actions, eval layout seed 0.")
+        print(f"| {dev.device_kind} | {r['contacts']} ({r['slots']}) | {r['envs']:,} | "
+              f"{r['env_sps']:,.0f} | {phys} | {ratio} | {r['compile_s']:.1f} | {mem} |")
+    print(f"\n{args.steps} policy steps per call (5 physics substeps each), median of "
+          f"{args.repeats} calls after a warm-up, random actions, eval layout seed 0, "
+          f"randomize {args.randomize}.")
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
@@ -146,8 +152,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
         if not args.contacts or set(args.contacts) - set(go1_env.CONTACT_GEOMS):
             raise go1_env.EnvError(f"--contacts {' '.join(args.contacts)}: give one or more of "
                                    f"{', '.join(go1_env.CONTACT_GEOMS)}")
-        if not args.envs:
-            raise go1_env.EnvError("--envs needs at least one batch size")
+        if not args.num_envs:
+            raise go1_env.EnvError("--num-envs needs at least one batch size")
     except go1_env.EnvError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)

@@ -7,14 +7,17 @@ assets/go1.xml. It is the template to copy onto a robot computer. The files come
 `python ppo_expert.py --export ...` (expert_<speed>.onnx + .json, one per expert) and
 `python ddqn_speed.py --export ...` (selector.onnx + .json); each .json sidecar lists what the
 graph expects: the observation layout and scales, the default joint pose, the action scale and
-clip, the PD gains, the torque limits, the rates and the height-scan points.
+clip, the PD gains, the torque limits and torque-speed curve, the joints' friction and armature,
+the rates and the height-scan points.
 
 What it does, in go1_env.py's and ddqn_speed.py's order (observation noise off):
   - every 0.4 s (the selector's decision period) the selector's Q-values on the current
     observation pick a speed command and with it the expert that runs until the next decision;
   - every 0.02 s (50 Hz) the observation is built from the MuJoCo state exactly as go1_env builds
     it, the expert maps it to joint targets q* = q_default + action_scale * action;
-  - every 0.004 s (250 Hz) tau = Kp (q* - q) - Kd qdot, clipped to the torque limits, steps physics.
+  - every 0.004 s (250 Hz) tau = Kp (q* - q) - Kd qdot, clipped to the torque limits and, in the
+    direction of motion, to the motors' torque-speed curve, steps physics (joint friction and
+    armature are in assets/go1.xml, as in training).
 `DualLayer` is the controller (one `act` per policy step); the rest simulates the robot. On a
 robot, `observe` takes its values from the state estimator (trunk velocity, orientation), the
 joint encoders and an elevation map (the height scan), and the PD law runs on the motor drivers
@@ -98,8 +101,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
 # ----------------------------------------------------------------------------------------------
 
 ROBOT_KEYS = ("observation", "height_scan", "joints", "default_joint_pos", "action_scale",
-              "clip_actions", "kp", "kd", "torque_limits", "policy_dt", "sim_dt", "heading",
-              "spawn_height", "contact_geoms")
+              "clip_actions", "kp", "kd", "torque_limits", "motor_speed_limits",
+              "full_torque_speed", "joint_model", "policy_dt", "sim_dt", "heading", "spawn_height",
+              "contact_geoms")
 """The parts of an expert's sidecar that describe the robot and its control (all experts agree)."""
 
 
@@ -119,6 +123,10 @@ class Spec:
     kp: float  # N m / rad
     kd: float  # N m s / rad
     torque_limits: np.ndarray  # [12] N m
+    speed_limits: np.ndarray  # [12] rad/s: no torque in the direction of motion at this speed
+    full_torque_speed: float  # share of the speed limit up to which the full torque is available
+    joint_friction: np.ndarray  # [12] N m: friction loss of each joint (in the MuJoCo model)
+    armature: np.ndarray  # [12] kg m^2: armature of each joint (in the MuJoCo model)
     policy_dt: float  # s
     sim_dt: float  # s
     heading_gain: float  # yaw-rate command per rad of heading error (1/s)
@@ -148,7 +156,11 @@ def make_spec(robot: dict, sel: dict) -> Spec:
         scan_clip=scan["clip"], joints=tuple(robot["joints"]),
         default_pose=np.asarray(robot["default_joint_pos"]), action_scale=robot["action_scale"],
         clip_actions=robot["clip_actions"], kp=robot["kp"], kd=robot["kd"],
-        torque_limits=np.asarray(robot["torque_limits"]), policy_dt=robot["policy_dt"],
+        torque_limits=np.asarray(robot["torque_limits"]),
+        speed_limits=np.asarray(robot["motor_speed_limits"]),
+        full_torque_speed=robot["full_torque_speed"],
+        joint_friction=np.asarray(robot["joint_model"]["frictionloss"]),
+        armature=np.asarray(robot["joint_model"]["armature"]), policy_dt=robot["policy_dt"],
         sim_dt=robot["sim_dt"], heading_gain=robot["heading"]["gain"],
         max_yaw_rate=robot["heading"]["max_yaw_rate"], spawn_height=robot["spawn_height"],
         contact_geoms=tuple(robot["contact_geoms"]),
@@ -325,9 +337,18 @@ class DualLayer:
 
 
 def pd_torque(spec: Spec, target, qpos, qvel) -> np.ndarray:
-    """tau = Kp (q* - q) - Kd qdot, clipped to the torque limits (go1_env.Go1Env.pd_torque)."""
-    tau = spec.kp * (target - qpos[7:]) - spec.kd * qvel[6:]
-    return np.clip(tau, -spec.torque_limits, spec.torque_limits)
+    """tau = Kp (q* - q) - Kd qdot, clipped to the torque limits and, in the direction of motion,
+    to the torque-speed curve: the full torque up to full_torque_speed of the speed limit, then
+    linearly to 0 at the limit; braking torque is never reduced (go1_env.Go1Env.pd_torque of the
+    nominal robot). On a robot the motor drivers and the motors themselves do this."""
+    qd = qvel[6:]
+    tau = spec.kp * (target - qpos[7:]) - spec.kd * qd
+    f = spec.full_torque_speed
+    speed = np.clip((1.0 - np.abs(qd) / spec.speed_limits) / (1.0 - f), 0.0, 1.0)
+    limit = spec.torque_limits
+    high = np.where(qd > 0, limit * speed, limit)  # largest positive torque
+    low = np.where(qd < 0, -limit * speed, -limit)
+    return np.clip(tau, low, high)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -336,7 +357,7 @@ def pd_torque(spec: Spec, target, qpos, qvel) -> np.ndarray:
 
 def load_scene(spec: Spec, path: Optional[str]) -> mujoco.MjModel:
     """The scene with training's contact set (only `spec.contact_geoms` of the robot touch the
-    ground) and a converged solver."""
+    ground) and a converged solver; refuses a Go1 of other joints, joint friction or armature."""
     if path is None:
         mj = mujoco.MjSpec.from_file(str(GO1_XML))
         mj.worldbody.add_geom(name="terrain", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
@@ -353,6 +374,11 @@ def load_scene(spec: Spec, path: Optional[str]) -> mujoco.MjModel:
     names = tuple(model.joint(j).name for j in range(1, model.njnt))
     if names != spec.joints:
         raise DeployError(f"the scene's joints {names} are not the policy's {spec.joints}")
+    for what, have, want in (("friction loss", model.dof_frictionloss[6:], spec.joint_friction),
+                             ("armature", model.dof_armature[6:], spec.armature)):
+        if not np.allclose(have, want, rtol=1e-6, atol=1e-9):
+            raise DeployError(f"the scene's joint {what} {have.tolist()} is not the policy's "
+                              f"{want.tolist()} (assets/go1.xml's)")
     model.opt.timestep = spec.sim_dt
     model.opt.iterations, model.opt.ls_iterations = SOLVER_ITERATIONS, LS_ITERATIONS
     return model

@@ -60,7 +60,7 @@ def expert_dir(tmp_path_factory) -> Path:
         norm = ppo_expert.normalizer_update(ppo_expert.normalizer_init(), jnp.asarray(obs))
         args = ppo_expert.Args(speed=speed, actor_hidden=(32, 32))
         ppo_expert.save_policy(expert_path(d, speed), speed, (32, 32), params, norm,
-                               json.dumps(dataclasses.asdict(args)), {"commands": ["random"]})
+                               json.dumps(dataclasses.asdict(args)), {"runs": []})
     return d
 
 
@@ -318,8 +318,10 @@ def test_selector_file_alone_gives_identical_q_values(ddqn_run, expert_dir, tmp_
                                 for s in TIERS]
     assert sel.env_config == json.loads(json.dumps(dataclasses.asdict(ddqn_run.args.env)))
     assert sel.meta["iteration"] == 2 and sel.meta["env_steps"] == 8000
-    assert sel.meta["map_seeds"] == [0, 1] and sel.meta["devices"] == ["cpu"]
-    assert sel.meta["commands"] == [ddqn_speed.command_line(ddqn_run.args)]
+    assert sel.meta["map_seeds"] == [0, 1]
+    (run,) = sel.meta["runs"]
+    assert run["command"] == ddqn_speed.command_line(ddqn_run.args) and run["device"] == "cpu"
+    assert run["commit"] == ddqn_speed.git_commit() and run["wall_time_s"] == sel.meta["wall_time_s"] > 0
     assert alone.stat().st_size < 100_000  # the light file: Q-network and normaliser only
     rng = np.random.default_rng(5)
     obs = np.concatenate([np.asarray(ts.env_state.obs).reshape(-1, OBS_SIZE),
@@ -382,8 +384,10 @@ def test_resume_continues_exactly(ddqn_run, tmp_path, run_train):
     resumed = list(csv.DictReader(open(out / "log.csv")))
     assert [r["iteration"] for r in resumed] == ["0", "1"] and resumed[0] == rows[0]
     assert resumed[1]["charts/episodic_return"] == rows[1]["charts/episodic_return"]
-    commands = ddqn_speed.load_selector(out / "selector.msgpack").meta["commands"]
-    assert len(commands) == 2 and "--resume" in commands[1] and "--resume" not in commands[0]
+    meta = ddqn_speed.load_selector(out / "selector.msgpack").meta
+    first, second = meta["runs"]
+    assert "--resume" in second["command"] and "--resume" not in first["command"]
+    assert meta["wall_time_s"] == pytest.approx(first["wall_time_s"] + second["wall_time_s"], abs=0.11)
 
 
 def test_resume_refuses_other_settings_or_experts(ddqn_run, expert_dir, tmp_path):
@@ -519,14 +523,11 @@ def test_second_signal_exits_at_once(expert_dir, tmp_path, cache_env):
 
 def test_shipped_selectors_are_the_recipes_over_the_shipped_experts():
     """assets/selectors: each selector.msgpack loads alone, was trained over the very expert files
-    shipped in assets/experts, and its saved Args are the defaults (four) or the defaults with
-    --experts single --expert-speed 2.5 --env.noise-level-min None (single), host settings
-    aside."""
+    shipped in assets/experts, and its saved Args are its kind's recipe (`python ddqn_speed.py`,
+    `python ddqn_speed.py --experts single`), host settings aside."""
     _, _, files = ddqn_speed.load_experts(REPO / "assets" / "experts", TIERS)
     defaults = ddqn_speed.Args()
-    recipes = {"four": defaults, "single": dataclasses.replace(
-        defaults, experts="single", expert_speed=2.5,
-        env=dataclasses.replace(defaults.env, noise_level_min=None))}
+    recipes = {kind: ddqn_speed.recipe(kind) for kind in ("four", "single")}
     plain = lambda d: {k: v for k, v in d.items() if k not in ddqn_speed.HOST_FIELDS}  # noqa: E731
     for name, recipe in recipes.items():
         path = REPO / "assets" / "selectors" / name / "selector.msgpack"
@@ -546,6 +547,24 @@ def test_command_line_round_trip():
     assert flags[:2] == ["python", "ddqn_speed.py"]
     assert ddqn_speed.parse_args(flags[2:]) == args
     assert ddqn_speed.command_line(ddqn_speed.Args()) == "python ddqn_speed.py"
+
+
+def test_each_selector_kind_defaults_to_its_recipe(tmp_path):
+    """`--experts single` alone is method 5's selector: the 2.5 m/s expert, every episode at the
+    experts' training noise; the four-expert one draws each episode's level. A flag still wins."""
+    out = ["--out-dir", str(tmp_path / "run")]
+    parse = lambda *flags: dataclasses.replace(ddqn_speed.parse_args([*flags, *out]), out_dir=None)  # noqa: E731
+    four, single = parse(), parse("--experts", "single")
+    assert four == ddqn_speed.Args() == ddqn_speed.recipe("four")
+    assert single == ddqn_speed.recipe("single") and single.speeds == (2.5,)
+    assert (four.env.noise_level_min, single.env.noise_level_min) == (0.0, None)
+    assert dataclasses.replace(single.env, noise_level_min=0.0) == four.env  # nothing else differs
+    assert ddqn_speed.command_line(single) == "python ddqn_speed.py --experts single"
+    assert parse("--experts=single") == single
+    drawn = parse("--env.noise-level-min", "0", "--experts", "single")
+    assert drawn.experts == "single" and drawn.env.noise_level_min == 0.0
+    assert ddqn_speed.command_line(drawn) == "python ddqn_speed.py --experts single --env.noise-level-min 0.0"
+    assert parse(*shlex.split(ddqn_speed.command_line(drawn))[2:]) == drawn
 
 
 @pytest.mark.parametrize("argv, message", [

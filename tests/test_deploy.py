@@ -121,6 +121,15 @@ def test_sidecars_describe_the_env(export_dir, eval_env):
     np.testing.assert_array_equal(expert["height_scan"]["points"], go1_env.SCAN_POINTS)
     np.testing.assert_allclose(expert["default_joint_pos"], env.default_pose)
     np.testing.assert_allclose(expert["torque_limits"], env.torque_limit)
+    np.testing.assert_allclose(expert["motor_speed_limits"], env.speed_limit)
+    assert expert["full_torque_speed"] == env.cfg.full_torque_speed == 0.5
+    joints = expert["joint_model"]
+    np.testing.assert_allclose(joints["frictionloss"], env.mj_model.dof_frictionloss[6:])
+    np.testing.assert_allclose(joints["armature"], env.mj_model.dof_armature[6:])
+    assert min(joints["frictionloss"]) > 0 and min(joints["armature"]) > 0
+    m = env.mj_model  # both 'legs': the feet, knees, thighs, hips and 4 trunk spheres
+    touching = [m.geom(g).name for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g]]
+    assert expert["contact_geoms"] == touching and len(touching) == 20, expert["contact_geoms"]
     assert expert["joints"] == [env.mj_model.joint(j).name for j in range(1, 13)]
     gains = (expert["kp"], expert["kd"], expert["policy_dt"], expert["sim_dt"])
     assert gains == (20.0, 0.5, 0.02, 0.004)
@@ -129,6 +138,57 @@ def test_sidecars_describe_the_env(export_dir, eval_env):
     selector = json.loads((export_dir / "selector.json").read_text())
     assert selector["commands"] == selector["experts"] == list(TIERS)
     assert selector["decision_steps"] == ddqn_speed.DECISION_STEPS
+
+
+def test_runner_pd_torque_is_go1_envs(export_dir, eval_env):
+    """The runner's PD law with the torque-speed curve equals go1_env's for the nominal robot:
+    joint speeds from rest to past the motors' limits, both signs, motoring and braking."""
+    env = eval_env.env
+    spec, _, _ = run_onnx.load_export(export_dir)
+    rng = np.random.default_rng(0)
+    share = np.concatenate([np.linspace(-1.3, 1.3, 27), [-1.0, -0.75, -0.5, 0.5, 0.75, 1.0]])
+    error = np.linspace(-2.0, 2.0, 9)  # rad: Kp 20 x 2 rad is past every torque limit
+    qd = np.repeat(share[:, None] * env.speed_limit, len(error), 0)  # [n, 12] rad/s
+    n = len(qd)
+    qpos = np.tile(np.concatenate([[0, 0, 0.3, 1, 0, 0, 0], env.default_pose]), (n, 1))
+    qpos[:, 7:] += rng.uniform(-0.2, 0.2, (n, 12))
+    qvel = np.concatenate([rng.normal(0, 0.5, (n, 6)), qd], 1)
+    target = qpos[:, 7:] + np.tile(error, len(share))[:, None] * rng.uniform(0.5, 1.0, (n, 12))
+    want = np.asarray(jax.vmap(env.pd_torque, (0, 0, 0, None))(
+        jnp.asarray(target, jnp.float32), jnp.asarray(qpos, jnp.float32),
+        jnp.asarray(qvel, jnp.float32), env.nominal_dynamics()))
+    got = np.stack([run_onnx.pd_torque(spec, target[k], qpos[k], qvel[k]) for k in range(n)])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
+    # the cases cover the curve: motoring torque cut below the limit (to 0 past the speed limit),
+    # braking torque at the full limit past the speed limit
+    raw = spec.kp * (target - qpos[:, 7:]) - spec.kd * qd
+    limit = spec.torque_limits
+    motoring = np.sign(raw) == np.sign(qd)
+    cut = motoring & (np.abs(got) < np.minimum(np.abs(raw), limit) - 0.1)
+    assert cut.sum() > 100 and (cut & (np.abs(qd) > 0.75 * spec.speed_limits)).sum() > 50
+    assert (got[motoring & (np.abs(qd) > 1.01 * spec.speed_limits)] == 0).all()
+    braking = ~motoring & (np.abs(qd) > spec.speed_limits) & (np.abs(raw) > limit)
+    assert braking.sum() > 50
+    np.testing.assert_allclose(np.abs(got[braking]), np.broadcast_to(limit, got.shape)[braking])
+    # by hand: at 3/4 of the speed limit, half the torque limit
+    tau = run_onnx.pd_torque(spec, qpos[0, 7:] + 2.0, qpos[0],
+                             np.concatenate([np.zeros(6), 0.75 * spec.speed_limits]))
+    np.testing.assert_allclose(tau, 0.5 * limit)
+
+
+def test_runner_refuses_other_joint_friction(export_dir, tmp_path):
+    """A scene whose Go1 has other joint friction than the policy's sidecar is refused."""
+    spec, _, _ = run_onnx.load_export(export_dir)
+    mj = mujoco.MjSpec.from_file(str(run_onnx.GO1_XML))
+    mj.worldbody.add_geom(name="terrain", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
+    model = mj.compile()
+    path = tmp_path / "scene.mjb"
+    mujoco.mj_saveModel(model, str(path), None)
+    run_onnx.load_scene(spec, str(path))  # go1.xml's joints: accepted
+    model.dof_frictionloss[8] *= 2  # FR knee
+    mujoco.mj_saveModel(model, str(path), None)
+    with pytest.raises(run_onnx.DeployError, match="friction loss"):
+        run_onnx.load_scene(spec, str(path))
 
 
 def test_runner_observation_is_go1_envs(eval_scene, recorded):

@@ -1,5 +1,5 @@
 """evaluate.py: the distance measure, the shared routes, Figure 5's route, the flags, a tiny
-end-to-end run, the expert report, and scripts/rule_commands.py."""
+end-to-end run in each engine, the expert report, and scripts/rule_commands.py."""
 
 import csv
 import dataclasses
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -272,6 +273,10 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
             assert all(0 <= c["falls"] <= c["entered"] for c in by_tile)
     meta = data["meta"]
     assert meta["seeds"] == [1000, 1001]
+    assert meta["engine"]["engine"] == "mjx"
+    assert (meta["engine"]["solver_iterations"], meta["engine"]["ls_iterations"]) == (1, 5)
+    assert "Physics: MuJoCo MJX" in table.splitlines()[0] and "1 solver iteration," in table
+    assert "Physics: MuJoCo MJX" in breakdown.splitlines()[0]
     assert meta["selector_trained_over_these_experts"] == {"single": True, "four": True}
     assert meta["command"].startswith("python evaluate.py --seeds 1000 1001")
     assert meta["checkpoints"]["expert 0.5"] == evaluate.file_sha256(
@@ -292,6 +297,34 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     assert sorted(p.name for p in out.glob("*.png")) == ["figure4.png", "figure5.png", "table4.png"]
     for png in out.glob("*.png"):
         assert png.stat().st_size > 5000, png
+
+
+def test_end_to_end_in_plain_mujoco(random_checkpoints, tmp_path):
+    """--engine mujoco: the same tables, in their own folder's place, naming the engine."""
+    root = random_checkpoints
+    out = tmp_path / "mujoco"
+    cmd = [sys.executable, str(ROOT / "evaluate.py"), "--engine", "mujoco", "--workers", "2",
+           "--seeds", "1000", "--methods", "4", "6", "--episodes", "2", "--no-figures",
+           "--out", str(out), "--expert-dir", str(root / "experts"),
+           "--selector-four", str(root / "selectors/four/selector.msgpack")]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "simulated 10.0 s of 10 s" in run.stdout and "2 threads" in run.stdout
+    table = (out / "table4.md").read_text()
+    head = "Physics: plain MuJoCo %s (mj_step), 100 solver iterations, 50 line-search iterations."
+    assert table.splitlines()[0].endswith(head % mujoco.__version__)
+    assert (out / "breakdown.md").read_text().splitlines()[0].endswith(head % mujoco.__version__)
+    data = json.loads((out / "table4.json").read_text())
+    assert data["meta"]["engine"] == {"engine": "mujoco",
+                                      "physics": f"plain MuJoCo {mujoco.__version__} (mj_step)",
+                                      "solver_iterations": 100, "ls_iterations": 50}
+    assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 --methods 4 6 ")
+    assert "--engine mujoco --workers 2" in data["meta"]["command"]
+    for m in ("4", "6"):
+        r = data["methods"][m]
+        assert r["routes"] == 2 and np.isfinite(r["mean_m"]) and -5.0 < r["mean_m"] < 35.0
+    assert data["methods"]["4"]["command_share"]["3.5"] == pytest.approx(1.0)
+    assert not list(out.glob("*.png"))
 
 
 def test_missing_checkpoint_names_the_file_and_command(tmp_path):
@@ -348,19 +381,38 @@ def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_pa
     assert all(0 <= f <= n for f, n in zip(r["falls_by_level"], r["episodes_by_level"]))
     assert sum(r["falls_by_level"]) == round(r["fall_rate"] * 12)
     assert r["fall_rate"] > 0  # this expert falls: the counts are not trivially zero
-    assert r["terrain_row"] == 3.5
+    assert r["terrain_row"] == go1_env.TIER_GROUND[3.5]  # the tier's recipe: the 2.5 m/s row
+    # its targets bend the knees 0.5 rad past the top of their range: they leave it on most steps
+    assert r["knee_in_range"] < 0.5 and 0.0 <= r["joint_speed_ok"] <= 1.0
+    assert r["physics"]["engine"] == "mjx" and r["randomize"] == "off"
+
+
+def test_expert_report_in_plain_mujoco(random_checkpoints):
+    """The flat-ground part in the plain-MuJoCo engine: the untrained expert stands, its knees in
+    range and its joints slow; the engine refuses the randomised 'edges' robot."""
+    path = random_checkpoints / "experts" / "3.5" / "policy.msgpack"
+    r = evaluate.evaluate_expert(path, episodes=4, layout="flat", engine="mujoco", workers=2)
+    assert r["physics"]["engine"] == "mujoco" and r["physics"]["solver_iterations"] == 100
+    assert r["fall_rate"] == 0.0 and abs(r["mean_speed"]) < 0.2
+    assert r["knee_in_range"] == 1.0 and r["joint_speed_ok"] == 1.0
+    with pytest.raises(go1_env.EnvError, match="randomize 'off'"):
+        evaluate.evaluate_expert(path, episodes=4, randomize="edges", engine="mujoco")
 
 
 def test_expert_report_uses_the_ground_the_expert_trained_on(random_checkpoints):
     """An expert trained with --env.terrain-tier is reported on that row's ground, with its own
-    commands; one without, on its tier's row."""
+    commands; one without, on its tier's recipe row (go1_env.TIER_GROUND: 2.5 for 3.5 m/s)."""
     own = ppo_expert.load_policy(random_checkpoints / "experts" / "3.5" / "policy.msgpack")
-    moved_env = dict(own.env_config, terrain_tier=2.5)
+    moved_env = dict(own.env_config, terrain_tier=0.5)
     moved = evaluate.report_env_config(moved_env, 3.5, "train", 0)
     mine = evaluate.report_env_config(own.env_config, 3.5, "train", 0)
-    assert moved.terrain.tier == 2.5 and mine.terrain.tier == 3.5
+    assert moved.terrain.tier == 0.5 and mine.terrain.tier == go1_env.TIER_GROUND[3.5] == 2.5
     assert moved.commands == mine.commands == T.TABLE2[3.5].command_range
     assert moved.noise_level == 0.0 and not moved.auto_reset and not moved.curriculum
+    assert mine.randomize == "off"  # the nominal robot, whatever the expert trained with
+    assert evaluate.report_env_config(dict(own.env_config, randomize="uniform"), 3.5, "flat", 0,
+                                      "edges").randomize == "edges"
+    assert evaluate.eval_env_config().randomize == "off"
     assert evaluate.report_env_config(own.env_config, 3.5, "flat", 0).terrain.layout == "flat"
     with pytest.raises(ddqn_speed.CheckpointError, match="does not know: warp_factor"):
         evaluate.env_config_from_dict(dict(own.env_config, warp_factor=9))
@@ -401,39 +453,90 @@ def test_flat_starts_leave_10_s_at_3_5_m_s_on_the_map():
 
 
 FLAT_SPEED = {0.5: 0.56, 1.5: 1.36, 2.5: 2.2, 3.5: 3.05}  # 12% fast, 9% slow, 12% slow, >= 3.0
+FLAT_FALLS = {0.5: 0.0, 1.5: 0.02, 2.5: 0.01, 3.5: 0.004}  # target <= 1%
+KNEES = {0.5: 0.995, 1.5: 0.98, 2.5: 1.0, 3.5: 0.99}  # target >= 99% of the steps
+JOINT_SPEEDS = {0.5: 0.97, 1.5: 1.0, 2.5: 0.99, 3.5: 0.999}  # target >= 99% of the steps
+EDGES_FALLS = {0.5: 0.05, 1.5: 0.1, 2.5: 0.0, 3.5: 0.06}  # target <= 5%
 
 
-def fake_evaluate_expert(path, episodes, layout="flat", command=None, start_speed=0.0):
+def fake_evaluate_expert(path, episodes, layout="flat", command=None, start_speed=0.0,
+                         randomize="off", engine="mjx", workers=None):
     """evaluate_expert's results without a rollout, for the report's layout and verdicts."""
     tier = float(Path(path).parent.name)
+    physics = {"engine": engine, "physics": f"{engine} (faked)", "solver_iterations": 1,
+               "ls_iterations": 5}
+    if randomize == "edges":
+        assert engine == "mjx" and layout == "flat" and command is None
+        return {"tier": tier, "fall_rate": EDGES_FALLS[tier], "physics": physics}
+    assert randomize == "off"
     if layout == "flat":
         return {"tier": tier, "command": tier, "mean_speed": FLAT_SPEED[tier], "std_speed": 0.01,
-                "fall_rate": 0.0, "left_map_rate": 0.0}
+                "fall_rate": FLAT_FALLS[tier], "left_map_rate": 0.0,
+                "knee_in_range": KNEES[tier], "joint_speed_ok": JOINT_SPEEDS[tier],
+                "physics": physics}
     if start_speed > 0:  # the handover column: commanded the tier's speed, starting at 3.5 m/s
         assert command == tier and start_speed == 3.5
         return {"fall_rate": 0.5, "left_map_rate": 0.0, "episodes_by_level": [2, 2],
-                "falls_by_level": [1, 1]}
+                "falls_by_level": [1, 1], "physics": physics}
     return {"fall_rate": 0.25, "left_map_rate": 0.0, "episodes_by_level": [2, 2],
             "falls_by_level": [0, 1], "mean_speed": 1.0, "command": 1.2,
-            "terrain_row": 2.5 if tier == 3.5 else tier}  # the 3.5 m/s expert: another row
+            "terrain_row": 2.5 if tier == 3.5 else tier,  # the 3.5 m/s expert: another row
+            "physics": physics}
 
 
-def test_speed_report_judges_each_target(monkeypatch, tmp_path):
-    """The speed-tracking table's verdicts (within 10% of the command; >= 3.0 m/s for 3.5), with
-    the expert rollouts replaced by fixed numbers."""
-    monkeypatch.setattr(evaluate, "evaluate_expert", fake_evaluate_expert)
-    out = tmp_path / "report"
-    evaluate.speed_report(evaluate.Args(expert_dir=str(tmp_path), expert_episodes=4), out)
+def report_rows(out: Path) -> tuple[list, dict]:
+    """speed_tracking.md's table lines and its rows by expert, the cells of each."""
     table = [line for line in (out / "speed_tracking.md").read_text().splitlines()
              if line.startswith("|")]
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
             for line in table if line.startswith("| ") and "Expert" not in line}
+    return table, rows
+
+
+def test_speed_report_judges_each_target(monkeypatch, tmp_path):
+    """The speed-tracking table's verdicts (speed within 10% of the command, >= 3.0 m/s for
+    3.5; flat falls <= 1%; knees in range and joints within their speed limits on >= 99% of the
+    steps; 'edges' falls <= 5%), with the expert rollouts replaced by fixed numbers."""
+    monkeypatch.setattr(evaluate, "evaluate_expert", fake_evaluate_expert)
+    out = tmp_path / "report"
+    evaluate.speed_report(evaluate.Args(expert_dir=str(tmp_path), expert_episodes=4), out)
+    table, rows = report_rows(out)
     assert len(table) == 6 and {line.count("|") for line in table} == {table[0].count("|")}
-    assert [rows[t][3] for t in ("0.5", "1.5", "2.5", "3.5")] == ["no", "yes", "no", "yes"]
-    assert rows["3.5"][4] == "2.5" and rows["1.5"][4] == "1.5"
-    assert rows["3.5"][5] == "25.0%" and rows["3.5"][6] == "0/2 / 1/2" and rows["3.5"][7] == "50.0%"
+    header = [c.strip() for c in table[0].split("|")[1:-1]]
+    assert header[3:12] == ["within 10%?", "Flat: falls", "<= 1%?", "Flat: knees in range (steps)",
+                            ">= 99%?", "Flat: joint speeds within limits (steps)", ">= 99%?",
+                            "Edges: falls", "<= 5%?"]
+    verdicts = {col: [rows[t][col] for t in ("0.5", "1.5", "2.5", "3.5")]
+                for col in (3, 5, 7, 9, 11)}
+    assert verdicts == {3: ["no", "yes", "no", "yes"], 5: ["yes", "no", "yes", "yes"],
+                        7: ["yes", "no", "yes", "yes"], 9: ["no", "yes", "yes", "yes"],
+                        11: ["yes", "no", "yes", "no"]}
+    assert rows["1.5"][4] == "2.0%" and rows["1.5"][6] == "98.0%" and rows["0.5"][8] == "97.0%"
+    assert rows["1.5"][10] == "10.0%"
+    assert rows["3.5"][12] == "2.5" and rows["1.5"][12] == "1.5"
+    assert rows["3.5"][13] == "25.0%" and rows["3.5"][14] == "0/2 / 1/2"
+    assert rows["3.5"][15] == "50.0%"
+    text = (out / "speed_tracking.md").read_text()
+    assert text.splitlines()[0].endswith("Physics: mjx (faked), 1 solver iteration, 5 line-search "
+                                         "iterations.")
     saved = json.loads((out / "speed_tracking.json").read_text())
-    assert [r["tier"] for r in saved] == list(TIERS)
+    assert [r["tier"] for r in saved["experts"]] == list(TIERS)
+    assert saved["meta"]["engine"]["engine"] == "mjx"
+    assert saved["meta"]["targets"] == evaluate.TARGETS
+
+
+def test_speed_report_in_plain_mujoco_has_no_edges_row(monkeypatch, tmp_path):
+    monkeypatch.setattr(evaluate, "evaluate_expert", fake_evaluate_expert)
+    out = tmp_path / "report"
+    evaluate.speed_report(evaluate.Args(expert_dir=str(tmp_path), expert_episodes=4,
+                                        engine="mujoco"), out)
+    table, rows = report_rows(out)
+    assert len(table) == 6 and {line.count("|") for line in table} == {table[0].count("|")}
+    assert all(rows[t][10:12] == ["MJX only", "-"] for t in ("0.5", "1.5", "2.5", "3.5"))
+    assert rows["0.5"][9] == "no"  # the other targets are judged as in MJX
+    saved = json.loads((out / "speed_tracking.json").read_text())
+    assert saved["meta"]["engine"]["engine"] == "mujoco"
+    assert all("edges" not in r for r in saved["experts"])
 
 
 def test_expert_flag_prints_one_experts_report(monkeypatch, tmp_path, capsys):
@@ -444,6 +547,8 @@ def test_expert_flag_prints_one_experts_report(monkeypatch, tmp_path, capsys):
     evaluate.main(evaluate.parse_args(["--expert", str(path), "--out", str(tmp_path / "out")]))
     text = capsys.readouterr().out
     assert "expert 1.5 m/s" in text and "mean forward speed 1.360" in text
+    assert "knees inside their Table 3 range on 98.0% of the steps" in text
+    assert "within its speed limit on 100.0%" in text and "'edges' robot: falls 0.100" in text
     assert "falls by terrain level: 0: 0/2, 1: 1/2" in text and "falls 0.500" in text
     assert not (tmp_path / "out").exists()  # one expert's report is printed, not written
     with pytest.raises(SystemExit) as e:

@@ -1,6 +1,8 @@
 """play.py: a route video of a few frames is written and decodes, the frame timing and the overlay
-are right, and --viewer without a display refuses in one line."""
+are right, the routes run in evaluate.py's env, and --viewer without a display refuses in one
+line."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -69,6 +71,18 @@ def test_panel_text_reports_the_fall():
     assert walking[1] == "command 2.5 m/s, expert 2.5 m/s" and walking[3] == "distance   1.5 m"
     assert fallen[3] == "distance   0.5 m" and fallen[-1] == "fell at 0.2 s"
     assert not any("fell" in text for text in walking)
+
+
+def test_env_is_evaluations():
+    """The routes run in evaluate.py's env (the nominal robot: no domain randomisation or pushes;
+    the starts, no resets); only the map seed and the route's length are play.py's own."""
+    import evaluate
+
+    args = play.parse_args(["--map-seed", "1003", "--seconds", "4", "--noise-level", "0.5"])
+    want = evaluate.eval_env_config(0.5, args.difficulty)
+    want = dataclasses.replace(want, episode_length_s=4.0,
+                               terrain=dataclasses.replace(want.terrain, seed=1003))
+    assert play.env_config(args) == want and want.randomize == "off"
 
 
 def test_viewer_without_display_exits_2(monkeypatch, capsys, tmp_path):

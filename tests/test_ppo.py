@@ -229,22 +229,34 @@ def test_resume_continues_exactly(ppo_runs):
         for k in r4:
             if k != "charts/SPS":
                 assert float(rr[k]) == pytest.approx(float(r4[k]), rel=1e-6, abs=1e-9, nan_ok=True), k
-    # provenance: both command lines, in order, and the totals of the whole run
+    # provenance: both runs, in order, each with its command, commit, card and wall time, and the
+    # totals of the whole run
     meta = json.loads(ppo_expert.read_blob(ppo_runs.resumed / "checkpoint.msgpack")["meta"])
-    assert len(meta["commands"]) == len(meta["devices"]) == 2 and "--resume" in meta["commands"][1]
+    first, second = meta["runs"]
+    assert "--resume" not in first["command"] and "--resume" in second["command"]
+    assert first["device"] == second["device"] == "cpu" and first["commit"] == ppo_expert.git_commit()
+    assert first["wall_time_s"] > 0 and second["wall_time_s"] > 0
+    assert meta["wall_time_s"] == pytest.approx(first["wall_time_s"] + second["wall_time_s"], abs=0.11)
     assert meta["env_steps"] == 4 * STEPS and meta["iteration"] == 4
     assert ppo_expert.load_policy(ppo_runs.resumed / "policy.msgpack").meta == meta
 
 
-def test_resume_without_envstate_starts_fresh_episodes(ppo_runs, run_train, tmp_path):
+def test_resume_without_envstate_starts_fresh_episodes(ppo_runs, run_train, tmp_path, monkeypatch):
+    """...and a resume on another card (another machine, the files carried over) records that card."""
     d = tmp_path / "no_envstate"
     shutil.copytree(ppo_runs.two, d)
     (d / "envstate.msgpack").unlink()
+    monkeypatch.setattr(ppo_expert, "device_name", lambda: "NVIDIA H200")
     record = []
     out = run_train(ppo_expert, Args(**TINY, total_timesteps=3 * STEPS, resume=str(d / "checkpoint.msgpack")),
                     record)
     assert "the robots start fresh episodes" in out
     assert int(record[-1].iteration) == 3
+    meta = ppo_expert.load_policy(d / "policy.msgpack").meta
+    assert [r["device"] for r in meta["runs"]] == ["cpu", "NVIDIA H200"]
+    before = ppo_expert.load_policy(ppo_runs.two / "policy.msgpack").meta
+    assert meta["runs"][0] == before["runs"][0]  # the earlier run's entry is kept as it was
+    assert meta["wall_time_s"] > before["wall_time_s"]
     saved = ppo_expert.read_blob(ppo_runs.two / "envstate.msgpack")["state"]
     assert saved["obs"].shape == (4, 235)  # the file it lacked held the robots of iteration 2
 
@@ -258,7 +270,7 @@ def test_resume_names_the_env_settings_that_differ(ppo_runs):
     env = dataclasses.replace(args.env, start_speed_max=3.5,
                               terrain=dataclasses.replace(args.env.terrain, seed=args.env.terrain.seed + 1))
     changed = ppo_expert.env_changes(payload, dataclasses.replace(args, env=env))
-    assert sorted(changed) == sorted(["start_speed_max: 0.0 -> 3.5",
+    assert sorted(changed) == sorted(["start_speed_max: None -> 3.5",
                                       f"terrain.seed: {args.env.terrain.seed} -> {args.env.terrain.seed + 1}"])
 
 
@@ -279,7 +291,9 @@ def test_save_load_gives_the_identical_action(ppo_runs, tmp_path):
     np.testing.assert_array_equal(got, want)
     assert float(jnp.abs(got).max()) > 0
     assert policy.meta["iteration"] == 4 and policy.meta["env_steps"] == 4 * STEPS
-    assert set(policy.meta) >= {"commands", "devices", "device", "commit", "wall_time_s", "date"}
+    assert set(policy.meta) == {"runs", "wall_time_s", "env_steps", "iteration", "date"}
+    (run,) = policy.meta["runs"]
+    assert set(run) == {"command", "commit", "device", "date", "wall_time_s"}
 
 
 @pytest.fixture(scope="package")
@@ -307,8 +321,10 @@ def test_script_end_to_end(cli_run, ppo_runs):
         ppo_expert.load_policy(out / "policy.msgpack", expect_tier=1.5)
     # the recorded command line is the one that ran, and parses back into the same Args
     want = Args(**TINY, total_timesteps=2 * STEPS, out_dir=str(out), allow_cpu=True)
-    (command,) = policy.meta["commands"]
-    assert command == ppo_expert.command_line(want)
+    (run,) = policy.meta["runs"]
+    command = run["command"]
+    assert command == ppo_expert.command_line(want) and run["device"] == "cpu"
+    assert run["wall_time_s"] == policy.meta["wall_time_s"] > 0
     assert tyro.cli(Args, args=shlex.split(command)[2:]) == want
     # the flags parse into the same Args as the in-process run of two iterations: same result
     cli, two = flat_payload(out / "checkpoint.msgpack"), flat_payload(ppo_runs.two / "checkpoint.msgpack")
@@ -357,10 +373,17 @@ def test_shipped_expert_is_a_light_policy_file(speed):
     assert not (path.parent / "checkpoint.msgpack").exists()  # critic and optimiser stay out of git
     policy = ppo_expert.load_policy(path, expect_tier=speed)
     assert policy.actor_hidden == (512, 256, 128) and policy.env_config["tier"] == speed
+    # made by the tier's recipe (`python ppo_expert.py --speed S`, resumed in chunks), run to its end
+    recipe = Args(speed=speed)
     meta = policy.meta
-    assert len(meta["commands"]) == len(meta["devices"]) >= 1 and meta["device"] == meta["devices"][-1]
-    assert all(f"ppo_expert.py --speed {speed} " in c for c in meta["commands"])
-    assert meta["env_steps"] > 1e8 and meta["iteration"] > 800 and meta["wall_time_s"] > 500
+    assert len(meta["runs"]) >= 1 and all(r["device"] and r["commit"] for r in meta["runs"])
+    for run in meta["runs"]:
+        args = tyro.cli(Args, args=shlex.split(run["command"])[2:])
+        host = dict(out_dir=None, resume=None, checkpoint_every_s=recipe.checkpoint_every_s)
+        assert dataclasses.replace(args, **host) == recipe, run["command"]
+    assert policy.env_config == json.loads(json.dumps(dataclasses.asdict(recipe.env)))
+    assert meta["iteration"] == recipe.num_iterations and meta["env_steps"] >= ppo_expert.TIER_STEPS[speed]
+    assert meta["wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in meta["runs"]), abs=0.1 * len(meta["runs"]))
     rows = read_log(path.parent / "log.csv")  # the shipped log ends where the policy does
     assert int(rows[-1]["iteration"]) == meta["iteration"] - 1 and int(rows[-1]["env_steps"]) == meta["env_steps"]
     obs = np.random.default_rng(0).normal(size=(3, 235)).astype(np.float32)
@@ -414,7 +437,7 @@ def test_overwrite_replaces_the_run(ppo_runs, tmp_path, run_train):
     assert all(after[name] != before[name] for name in before)
     assert [r["iteration"] for r in read_log(d / "log.csv")] == ["0"]  # none of the old rows
     meta = ppo_expert.load_policy(d / "policy.msgpack").meta
-    assert meta["iteration"] == 1 and len(meta["commands"]) == 1 and "--overwrite" in meta["commands"][0]
+    assert meta["iteration"] == 1 and len(meta["runs"]) == 1 and "--overwrite" in meta["runs"][0]["command"]
     assert ppo_expert.read_blob(d / "envstate.msgpack")["iteration"] == 1
 
 
@@ -578,7 +601,7 @@ def test_sigterm_checkpoints_the_initial_state(stopped_run, tmp_path):
     shutil.copy(out / "policy.msgpack", alone)
     policy = ppo_expert.load_policy(alone, expect_tier=2.5)
     assert policy.actor_hidden == Args().actor_hidden
-    assert policy.meta["commands"] == [f"python ppo_expert.py --speed 2.5 --out-dir {out} --allow-cpu"]
+    assert [r["command"] for r in policy.meta["runs"]] == [f"python ppo_expert.py --speed 2.5 --out-dir {out} --allow-cpu"]
     kernel = payload["params"]["actor"]["Dense_0"]["kernel"]
     np.testing.assert_array_equal(policy.params["Dense_0"]["kernel"], kernel)
 

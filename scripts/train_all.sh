@@ -1,0 +1,209 @@
+#!/usr/bin/env bash
+# Retrains every shipped policy from the code's defaults, one chunk of wall clock per call:
+#   1. the four experts, `python ppo_expert.py --speed S` (S = 0.5 1.5 2.5 3.5), side by side on
+#      one GPU, into runs/ppo_<S>;
+#   2. then the two selectors over them, `python ddqn_speed.py` and `python ddqn_speed.py
+#      --experts single`, side by side, into runs/ddqn_four and runs/ddqn_single;
+#   3. then it installs what evaluate.py loads into assets/experts/<S>/ and assets/selectors/<kind>/
+#      and prints a table of each run's env steps, wall time and cards.
+#   usage: scripts/train_all.sh [CHUNK_S]      (seconds of training per call, 10..540, default 540)
+# Each call trains the first unfinished stage for at most CHUNK_S seconds: each of its runs that
+# has not reached its end resumes its checkpoint.msgpack (or starts), and is stopped with SIGTERM
+# when the chunk ends (the trainers checkpoint within seconds); a finished run is skipped. Call it
+# again until it exits 0. A call takes CHUNK_S plus up to about 45 s (checks, the stop, packing).
+# Exit status: 0 all trained and installed; 3 the chunk ended with training left (call again);
+# 1 a trainer failed (the line names its log); 2 bad input (nothing started).
+# Variables (all optional):
+#   CHUNK_S        the chunk, if no argument is given
+#   RUNS           the run folders' parent (default runs): ppo_<S>, ddqn_<four|single>, experts/
+#                  (the selectors' copies of the experts), jax_cache/ and train_all.csv (one line
+#                  per chunk: date, stage, seconds, card, runs)
+#   INSTALL        where step 3 writes (default assets)
+#   EXPERT_ARGS    flags added to every expert's command line, SELECTOR_ARGS to every selector's,
+#                  e.g. small sizes and --allow-cpu to try the pipeline on a CPU; pass the same
+#                  ones on every call (a resume takes its settings from the command line)
+#   PYTHON         the interpreter (default python3)
+#   OUT            with it set, each run's light files (checkpoint.msgpack, its policy.msgpack or
+#                  selector.msgpack, log.csv, curve.png, choices.md/png, train.log: not the robots'
+#                  envstate.msgpack) are packed into $OUT/<run>.tar and train_all.csv copied there:
+#                  unpack the tars into RUNS on another machine to go on there.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+chunk=${1:-${CHUNK_S:-540}}
+if ! [[ $chunk =~ ^[0-9]+$ ]] || [ "$chunk" -lt 10 ] || [ "$chunk" -gt 540 ]; then
+  echo "error: CHUNK_S $chunk must be a whole number of seconds in [10, 540] (a call must stay" \
+       "under 10 minutes)" >&2
+  exit 2
+fi
+RUNS=${RUNS:-runs}; INSTALL=${INSTALL:-assets}; PYTHON=${PYTHON:-python3}
+EXPERT_ARGS=${EXPERT_ARGS:-}; SELECTOR_ARGS=${SELECTOR_ARGS:-}; OUT=${OUT:-}
+SPEEDS="0.5 1.5 2.5 3.5"
+export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
+       JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache PYTHONUNBUFFERED=1
+card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
+card=${card:-cpu}
+
+helper() {
+  # `helper state NAME COMMAND ...`: "NAME start|resume|done" per run, from its files and the
+  # trainer's own parse_args (a bad flag: its one-line error, exit 2); `helper table`: the table.
+  JAX_PLATFORMS=cpu "$PYTHON" - "$RUNS" "$@" <<'PY'
+import csv, json, shlex, sys
+from pathlib import Path
+sys.path.insert(0, ".")
+import ddqn_speed, ppo_expert
+
+runs, mode, rest = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
+if mode == "state":
+    for name, command in zip(rest[::2], rest[1::2]):
+        script, *flags = shlex.split(command)
+        mod = ppo_expert if script == "ppo_expert.py" else ddqn_speed
+        args = mod.parse_args(flags)
+        state = "start"
+        if args.resume is not None:
+            light = args.run_dir / ("policy.msgpack" if mod is ppo_expert else "selector.msgpack")
+            try:
+                meta = json.loads(mod.read_blob(light)["meta"])
+            except mod.CheckpointError as e:
+                sys.exit(f"error: {e}")
+            end = args.num_iterations if mod is ppo_expert else args.iterations
+            report_due = (mod is ddqn_speed and args.report_episodes > 0
+                          and not (args.run_dir / "choices.md").is_file())
+            state = "resume" if meta["iteration"] < end or report_due else "done"
+        print(name, state)
+else:
+    print(f"\n{'stage':9s}  {'run':11s}  {'env steps':>13s}  {'runs':>4s}  {'wall s':>7s}  "
+          f"{'iterations s':>12s}  card")
+    for stage, names, light in (("experts", [f"ppo_{s}" for s in ppo_expert.TIER_STEPS],
+                                 "policy.msgpack"),
+                                ("selectors", ["ddqn_four", "ddqn_single"], "selector.msgpack")):
+        for name in names:
+            if not (runs / name / light).is_file():
+                continue
+            meta = json.loads(ppo_expert.read_blob(runs / name / light)["meta"])
+            with open(runs / name / "log.csv") as f:
+                steps, busy = 0, 0.0  # seconds inside the iterations: env steps / SPS per row
+                for row in csv.DictReader(f):
+                    busy += (int(row["env_steps"]) - steps) / float(row["charts/SPS"])
+                    steps = int(row["env_steps"])
+            cards = " + ".join(dict.fromkeys(r["device"] for r in meta["runs"]))
+            print(f"{stage:9s}  {name:11s}  {meta['env_steps']:>13,d}  {len(meta['runs']):>4d}  "
+                  f"{meta['wall_time_s']:>7.0f}  {busy:>12.0f}  {cards}")
+    chunks = {}
+    if (runs / "train_all.csv").is_file():
+        for date, stage, seconds, card, names in csv.reader(open(runs / "train_all.csv")):
+            c = chunks.setdefault(stage, {"s": 0, "n": 0, "cards": {}})
+            c["s"], c["n"] = c["s"] + int(seconds), c["n"] + 1
+            c["cards"][card] = None
+    print("wall s: the run's wall clock over all its runs, start-up included (meta); iterations s:"
+          " time inside its iterations (log.csv).\nGPU wall clock per stage (train_all.csv; the"
+          " runs of a stage share the GPU): " + ", ".join(
+              f"{stage} {c['s']} s in {c['n']} chunk(s) on {' + '.join(c['cards'])}"
+              for stage, c in chunks.items())
+          + f"; total {sum(c['s'] for c in chunks.values())} s")
+PY
+}
+
+from_of() {  # $1 run folder: the flags that continue it, or start it there
+  if [ -f "$1/checkpoint.msgpack" ]; then echo "--resume $1/checkpoint.msgpack"
+  else echo "--out-dir $1"; fi
+}
+
+declare -A cmd
+expert_runs=$(printf 'ppo_%s ' $SPEEDS); selector_runs="ddqn_four ddqn_single"
+expert_dir=$RUNS/experts
+commands() {  # each run's command line as it stands: resume or start
+  local s
+  for s in $SPEEDS; do cmd[ppo_$s]="ppo_expert.py --speed $s $(from_of $RUNS/ppo_$s) $EXPERT_ARGS"; done
+  cmd[ddqn_four]="ddqn_speed.py $(from_of $RUNS/ddqn_four) --expert-dir $expert_dir $SELECTOR_ARGS"
+  cmd[ddqn_single]="ddqn_speed.py --experts single $(from_of $RUNS/ddqn_single)"
+  cmd[ddqn_single]+=" --expert-dir $expert_dir $SELECTOR_ARGS"
+}
+
+todo() {  # $@ run names: those not finished (the helper's status on bad input)
+  local pairs=() r out
+  commands
+  for r in "$@"; do pairs+=("$r" "${cmd[$r]}"); done
+  out=$(helper state "${pairs[@]}") || return $?
+  echo "$out" | awk '$2 != "done" {print $1}'
+}
+
+pack() {
+  [ -n "$OUT" ] || return 0
+  mkdir -p "$OUT"
+  local r files
+  for r in $expert_runs $selector_runs; do
+    [ -d "$RUNS/$r" ] || continue
+    files=$(cd "$RUNS" && ls $r/checkpoint.msgpack $r/policy.msgpack $r/selector.msgpack \
+      $r/log.csv $r/curve.png $r/choices.md $r/choices.png $r/train.log 2>/dev/null)
+    tar -cf "$OUT/$r.tar" -C "$RUNS" $files
+  done
+  [ -f "$RUNS/train_all.csv" ] && cp "$RUNS/train_all.csv" "$OUT/"
+  stat -c '%n %s' "$OUT"/* | awk '{printf "packed %s: %.1f MiB%s\n", $1, $2 / 2^20,
+                                          ($2 > 16 * 2^20 ? " (over 16 MiB)" : "")}'
+}
+
+train() {  # $1 stage, then its runs: side by side for one chunk, the GPU's memory split evenly
+  local stage=$1 r rc failed=0; shift
+  local frac; frac=$(awk -v n=$# 'BEGIN {printf "%.2f", 0.88 / n}')
+  declare -A pid
+  local t0=$SECONDS
+  echo "$(date -u +%FT%TZ) $stage: $* for up to $chunk s on $card (memory fraction $frac each)"
+  commands
+  for r in "$@"; do
+    mkdir -p "$RUNS/$r"
+    echo "=== $(date -u +%FT%TZ) on $card, chunk of $chunk s: python ${cmd[$r]}" >> "$RUNS/$r/train.log"
+    # --foreground: one SIGTERM to the trainer only (without it timeout signals its process group
+    # too, and a trainer that sees a second signal exits at once, without its last checkpoint)
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout --foreground --preserve-status -s TERM -k 30 \
+      "$chunk" "$PYTHON" ${cmd[$r]} >> "$RUNS/$r/train.log" 2>&1 &
+    pid[$r]=$!
+  done
+  for r in "$@"; do
+    wait "${pid[$r]}"; rc=$?
+    if [ $rc -ne 0 ]; then
+      failed=1
+      what="exited with status $rc"; [ $rc -eq 137 ] && what="did not stop within 30 s of SIGTERM"
+      echo "error: $r $what: see $RUNS/$r/train.log" >&2
+      tail -n 3 "$RUNS/$r/train.log" | sed 's/^/    /' >&2
+    fi
+  done
+  echo "$(date -u +%FT%TZ),$stage,$((SECONDS - t0)),$card,$*" >> "$RUNS/train_all.csv"
+  for r in "$@"; do grep -E '^(done|stopped)' "$RUNS/$r/train.log" | tail -n 1 | sed "s/^/$r: /"; done
+  if [ $failed -eq 1 ]; then pack; exit 1; fi
+}
+
+install() {
+  local s k
+  for s in $SPEEDS; do
+    mkdir -p "$INSTALL/experts/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$RUNS/ppo_$s/log.csv" \
+      "$RUNS/ppo_$s/curve.png" "$INSTALL/experts/$s/" || exit 1
+  done
+  for k in four single; do
+    mkdir -p "$INSTALL/selectors/$k" && cp "$RUNS/ddqn_$k/selector.msgpack" "$RUNS/ddqn_$k/log.csv" \
+      "$RUNS/ddqn_$k/curve.png" "$RUNS/ddqn_$k/choices.md" "$RUNS/ddqn_$k/choices.png" \
+      "$INSTALL/selectors/$k/" || exit 1
+  done
+  echo "installed the experts into $INSTALL/experts/ and the selectors into $INSTALL/selectors/"
+}
+
+experts_left=$(todo $expert_runs) || exit $?
+if [ -n "$experts_left" ]; then
+  train experts $experts_left
+  pack
+  left=$(todo $expert_runs) || exit $?
+  if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"
+  else echo "the experts are done; the next call trains the selectors"; fi
+  exit 3
+fi
+for s in $SPEEDS; do
+  mkdir -p "$expert_dir/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$expert_dir/$s/" || exit 1
+done
+selectors_left=$(todo $selector_runs) || exit $?
+if [ -n "$selectors_left" ]; then
+  train selectors $selectors_left
+  left=$(todo $selector_runs) || exit $?
+  if [ -n "$left" ]; then pack; echo "not finished:" $left "(the next call goes on)"; exit 3; fi
+fi
+pack
+install
+helper table

@@ -1,0 +1,130 @@
+"""evaluate.py's two physics engines: MJX and plain MuJoCo (`evaluate.MujocoEngine`, `--engine
+mujoco`) build the same observation from the same state and walk alike on a plane; the flag and
+the engine refuse what they cannot run."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import evaluate
+import go1_env
+import terrain as T
+from conftest import REPO
+
+ROBOTS = 2
+STEPS = 50  # 1 s
+# Largest MJX-vs-MuJoCo gap over STEPS steps of `sine_action` (measured: 3.7 mm, 1.6 mm, 0.022
+# rad). With the PD torques' sign flipped the robots collapse (0.27 m, 0.39 m, 2.1 rad); with 4
+# physics substeps per policy step instead of 5, 2.3 cm, 3.3 cm, 0.20 rad.
+HEIGHT_TOL, XY_TOL, JOINT_TOL = 0.01, 0.01, 0.08
+
+
+@pytest.fixture(scope="module")
+def plane():
+    """The flat layout, the nominal robot, no noise, no resets: both engines on one map of
+    ROBOTS robots, standing in the default pose on two tiles of the first column."""
+    cfg = go1_env.EnvConfig(tier=2.5, terrain=T.TerrainConfig(layout="flat"), noise_level=0.0,
+                            randomize="off", auto_reset=False, random_heading=False,
+                            spawn_jitter=0.0, curriculum=False, command_curriculum=False)
+    terrain = T.make_terrain(cfg.terrain)
+    env = go1_env.Go1Env(cfg, terrain)
+    params = evaluate.stack_params([env.make_params(terrain)])
+    reset = jax.jit(evaluate.over_maps(env.reset_to, (None, 0, 0, 0, 0),
+                                       (0, None, None, None, None)))
+    start = reset(params, jax.random.split(jax.random.PRNGKey(0), ROBOTS),
+                  jnp.array([[0, 2], [0, 4]]), jnp.zeros(ROBOTS), jnp.zeros(ROBOTS))
+    return {"env": env, "params": params, "start": start,
+            "engine": evaluate.MujocoEngine(env, [terrain], ROBOTS, workers=2),
+            "mjx_step": jax.jit(evaluate.over_maps(env.step, (None, 0, 0)))}
+
+
+def sine_action(k: int) -> jax.Array:
+    """[1, ROBOTS, 12]: thighs and calves swing in opposition at 1.5 Hz (the trunk bobs up and
+    down); the second robot also rocks its hips at 1 Hz."""
+    t = k * 0.02
+    a = np.zeros((1, ROBOTS, 12), np.float32)
+    a[..., 1::3] = 0.6 * np.sin(2 * np.pi * 1.5 * t)
+    a[..., 2::3] = -0.6 * np.sin(2 * np.pi * 1.5 * t)
+    a[:, 1, 0::3] = 0.3 * np.sin(2 * np.pi * 1.0 * t)
+    return jnp.asarray(a)
+
+
+def test_both_engines_build_the_same_observation_from_the_same_state(plane):
+    """An MJX step's qpos / qvel, put into the MjData and read back as the mujoco engine reads
+    them, give finish_step the MJX step's observation, and MuJoCo's collider sees the same feet
+    on the ground as MJX's."""
+    engine, params = plane["engine"], plane["params"]
+    before = plane["start"]
+    for k in range(10):
+        before = plane["mjx_step"](params, before, sine_action(k))
+    action = sine_action(10)
+    after = plane["mjx_step"](params, before, action)
+    qpos = np.asarray(after.data.qpos, np.float64).reshape(ROBOTS, -1)
+    qvel = np.asarray(after.data.qvel, np.float64).reshape(ROBOTS, -1)
+    for n, data in enumerate(engine.datas):
+        data.qpos[:], data.qvel[:] = qpos[n], qvel[n]
+        mujoco.mj_forward(engine.models[0], data)
+    read = lambda field: np.stack([getattr(d, field) for d in engine.datas])[None]  # noqa: E731
+    touching = np.stack([engine.touching(d) for d in engine.datas])[None]
+    mine = engine.finish(params, before, action, read("qpos").astype(np.float32),
+                         read("qvel").astype(np.float32), np.asarray(after.torques), touching)
+    np.testing.assert_allclose(np.asarray(mine.obs), np.asarray(after.obs), atol=1e-6)
+    assert np.abs(np.asarray(after.obs)[..., 48:]).max() > 0.1  # the height scan is not all 0
+    assert np.asarray(after.last_contact).all()  # standing: every foot down in MJX ...
+    np.testing.assert_array_equal(np.asarray(mine.last_contact), np.asarray(after.last_contact))
+    assert not np.asarray(mine.terminated).any()
+
+
+def test_both_engines_walk_alike_on_a_plane(plane):
+    """The same start and actions for 1 s: trunk and joints stay within HEIGHT_TOL, XY_TOL and
+    JOINT_TOL of each other (the solvers differ: 1 MJX iteration, 100 in plain MuJoCo)."""
+    engine, params = plane["engine"], plane["params"]
+    mjx_state = mujoco_state = plane["start"]
+    gap = np.zeros(3)
+    for k in range(STEPS):
+        mjx_state = plane["mjx_step"](params, mjx_state, sine_action(k))
+        mujoco_state = engine.step(params, mujoco_state, sine_action(k))
+        a, b = np.asarray(mjx_state.data.qpos), np.asarray(mujoco_state.data.qpos)
+        gap = np.maximum(gap, [np.abs(a[..., 2] - b[..., 2]).max(),
+                               np.abs(a[..., :2] - b[..., :2]).max(),
+                               np.abs(a[..., 7:] - b[..., 7:]).max()])
+    assert gap[0] < HEIGHT_TOL and gap[1] < XY_TOL and gap[2] < JOINT_TOL, gap
+    heights = np.asarray(mujoco_state.data.qpos[..., 2])
+    assert (heights > 0.2).all()  # still standing after 1 s of bobbing
+    assert not np.asarray(mujoco_state.terminated).any()
+    assert np.asarray(mujoco_state.step_count).tolist() == [[STEPS] * ROBOTS]
+
+
+def test_the_mujoco_engine_refuses_a_randomised_robot():
+    cfg = go1_env.EnvConfig(tier=2.5, terrain=T.TerrainConfig(layout="flat"), randomize="uniform")
+    terrain = T.make_terrain(cfg.terrain)
+    with pytest.raises(go1_env.EnvError, match="randomize 'off'.*not randomize 'uniform'"):
+        evaluate.MujocoEngine(go1_env.Go1Env(cfg, terrain), [terrain], 1)
+
+
+def test_engine_flag(capsys):
+    args = evaluate.parse_args(["--engine", "mujoco", "--workers", "3"])
+    assert args.engine == "mujoco" and args.workers == 3
+    assert str(evaluate.out_dir(args)) == "results/mujoco"
+    assert str(evaluate.out_dir(evaluate.parse_args([]))) == "results"
+    assert str(evaluate.out_dir(evaluate.parse_args(["--engine", "mujoco", "--out", "x"]))) == "x"
+    with pytest.raises(SystemExit) as e:
+        evaluate.parse_args(["--engine", "bogus"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith("error: ") and "--engine" in err[0] and "'mujoco'" in err[0]
+
+
+def test_engine_flag_refused_in_a_real_process(tmp_path):
+    run = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--engine", "bogus"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    assert run.returncode == 2 and len(lines) == 1, run.stderr
+    assert lines[0] == ("error: invalid choice 'bogus' for argument '--engine'. Expected one of "
+                        "('mjx', 'mujoco').")
+    assert not list(tmp_path.iterdir())

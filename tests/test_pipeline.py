@@ -1,0 +1,65 @@
+"""scripts/train_all.sh: what it refuses before anything starts, and a failing trainer failing the
+call (each test a few seconds: no training step runs).
+
+A whole pipeline from nothing to installed files takes minutes even at toy sizes on a CPU (four
+PPO iterations and two selector iterations to compile), so it is a manual check, in docs/gpu.md:
+`RUNS=/tmp/t/runs INSTALL=/tmp/t/assets EXPERT_ARGS=... SELECTOR_ARGS=... scripts/train_all.sh`.
+"""
+
+import os
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "scripts" / "train_all.sh"
+
+
+def train_all(tmp_path: Path, *argv: str, timeout: float = 120, **variables: str):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable,
+           "RUNS": str(tmp_path / "runs"), "INSTALL": str(tmp_path / "assets"), **variables}
+    env.pop("CHUNK_S", None)
+    return subprocess.run(["bash", str(SCRIPT), *argv], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=tmp_path)
+
+
+@pytest.mark.parametrize("chunk", ["0", "9", "541", "600", "1e3", "abc"])
+def test_a_chunk_out_of_range_is_refused(tmp_path, chunk):
+    r = train_all(tmp_path, chunk)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == [f"error: CHUNK_S {chunk} must be a whole number of seconds in "
+                                     "[10, 540] (a call must stay under 10 minutes)"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_flag_a_trainer_refuses_stops_the_call_before_anything_starts(tmp_path):
+    r = train_all(tmp_path, "60", EXPERT_ARGS="--num-envs 0 --allow-cpu")
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.splitlines() == ["error: --num-envs 0 must lie in [1, 1048576]"]
+    assert "Traceback" not in r.stdout + r.stderr and "experts:" not in r.stdout
+    assert list(tmp_path.iterdir()) == []  # no run folder, no log
+
+
+def test_a_failing_trainer_fails_the_call(tmp_path):
+    """Without --allow-cpu each expert refuses the CPU and exits 2 at once: the call exits 1 and
+    names every failed run and its log, and still packs what there is."""
+    out = tmp_path / "out"
+    r = train_all(tmp_path, "60", EXPERT_ARGS="--num-envs 16", OUT=str(out))
+    assert r.returncode == 1, r.stdout + r.stderr
+    runs = tmp_path / "runs"
+    for speed in (0.5, 1.5, 2.5, 3.5):
+        log = runs / f"ppo_{speed}" / "train.log"
+        assert f"error: ppo_{speed} exited with status 2: see {log}" in r.stderr
+        text = log.read_text()
+        assert text.startswith(f"=== ") and f"python ppo_expert.py --speed {speed} --out-dir " in text
+        assert "error: JAX found no accelerator" in text
+        with tarfile.open(out / f"ppo_{speed}.tar") as tar:
+            assert tar.getnames() == [f"ppo_{speed}/train.log"]
+    (chunk,) = (runs / "train_all.csv").read_text().splitlines()
+    date, stage, seconds, card, names = chunk.split(",")
+    assert (stage, card, names) == ("experts", "cpu", "ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5")
+    assert (out / "train_all.csv").read_text() == chunk + "\n"
+    assert not (tmp_path / "assets").exists() and not (runs / "experts").exists()
