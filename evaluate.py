@@ -106,8 +106,8 @@ class Args:
     engine, results/mujoco/ for the plain-MuJoCo one."""
     engine: Literal["mjx", "mujoco"] = "mjx"
     """Physics of every rollout (Table 4 and the expert report): 'mjx', the experts' training
-    physics (1 solver iteration); 'mujoco', plain MuJoCo's mj_step with a converged solver
-    (MUJOCO_ITERATIONS), as a deployment simulator runs it."""
+    physics (1 solver iteration); 'mujoco', plain MuJoCo's mj_step with a converged solver (100
+    iterations, 50 line-search iterations), as a deployment simulator runs it."""
     workers: Optional[int] = None
     """Threads that step the plain-MuJoCo engine's robots; None = one per CPU core."""
     expert_dir: str = "assets/experts"
@@ -1385,6 +1385,8 @@ def evaluate(args: Args) -> dict:
             "command": command_line(args),
             "commit": git_commit(), "date": datetime.date.today().isoformat(),
             "wall_time_s": round(time.time() - t0, 1)}
+    if engine is not None:  # the wall time's threads
+        meta["threads"] = len(engine.chunks)
     out.mkdir(parents=True, exist_ok=True)
     text = write_table(results, out, meta)
     print()

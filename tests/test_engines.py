@@ -16,88 +16,90 @@ import go1_env
 import terrain as T
 from conftest import REPO
 
-ROBOTS = 2
+N = 8  # robots: test_env.py's batch, so that a whole-suite run compiles the MJX step once
 STEPS = 50  # 1 s
-# Largest MJX-vs-MuJoCo gap over STEPS steps of `sine_action` (measured: 3.7 mm, 1.6 mm, 0.022
-# rad). With the PD torques' sign flipped the robots collapse (0.27 m, 0.39 m, 2.1 rad); with 4
-# physics substeps per policy step instead of 5, 2.3 cm, 3.3 cm, 0.20 rad.
+HEADINGS = np.linspace(-0.5, 0.5, N)
+# Bounds of the largest MJX-vs-MuJoCo gap over STEPS steps of `sine_action`: trunk height, trunk
+# xy (m), joint angles (rad). Measured: 5.5 mm, 4.9 mm, 0.036 rad; with the PD torques' sign
+# flipped in the engine 0.21 m, 40 m, 3.0 rad; with 4 physics substeps per policy step instead
+# of 5, 2.3 cm, 2.5 cm, 0.20 rad.
 HEIGHT_TOL, XY_TOL, JOINT_TOL = 0.01, 0.01, 0.08
 
 
+def with_map_axis(tree):
+    """A batch of robots [N, ...] as the engine's [maps = 1, N, ...]."""
+    return jax.tree.map(lambda x: x[None], tree)
+
+
 @pytest.fixture(scope="module")
-def plane():
-    """The flat layout, the nominal robot, no noise, no resets: both engines on one map of
-    ROBOTS robots, standing in the default pose on two tiles of the first column."""
-    cfg = go1_env.EnvConfig(tier=2.5, terrain=T.TerrainConfig(layout="flat"), noise_level=0.0,
-                            randomize="off", auto_reset=False, random_heading=False,
-                            spawn_jitter=0.0, curriculum=False, command_curriculum=False)
-    terrain = T.make_terrain(cfg.terrain)
-    env = go1_env.Go1Env(cfg, terrain)
-    params = evaluate.stack_params([env.make_params(terrain)])
-    reset = jax.jit(evaluate.over_maps(env.reset_to, (None, 0, 0, 0, 0),
-                                       (0, None, None, None, None)))
-    start = reset(params, jax.random.split(jax.random.PRNGKey(0), ROBOTS),
-                  jnp.array([[0, 2], [0, 4]]), jnp.zeros(ROBOTS), jnp.zeros(ROBOTS))
-    return {"env": env, "params": params, "start": start,
-            "engine": evaluate.MujocoEngine(env, [terrain], ROBOTS, workers=2),
-            "mjx_step": jax.jit(evaluate.over_maps(env.step, (None, 0, 0)))}
+def plane(eval_env, flat_params, flat_terrain):
+    """The eval env (nominal robot, no noise) on the flat map, and the mujoco engine on the same
+    map: N robots standing in the default pose on the first column's tiles and one more, facing
+    HEADINGS."""
+    tiles = jnp.array([[0, j] for j in range(7)] + [[3, 3]], jnp.int32)
+    start = eval_env.reset_to(flat_params, jax.random.split(jax.random.key(0), N), tiles,
+                              HEADINGS, jnp.zeros(N))
+    return {"start": start, "params": evaluate.stack_params([flat_params]),
+            "engine": evaluate.MujocoEngine(eval_env.env, [flat_terrain], N, workers=2)}
 
 
 def sine_action(k: int) -> jax.Array:
-    """[1, ROBOTS, 12]: thighs and calves swing in opposition at 1.5 Hz (the trunk bobs up and
-    down); the second robot also rocks its hips at 1 Hz."""
+    """[N, 12]: thighs and calves swing in opposition at 1.5 Hz (the trunk bobs up and down),
+    each robot at its own amplitude; the odd robots also rock their hips at 1 Hz."""
     t = k * 0.02
-    a = np.zeros((1, ROBOTS, 12), np.float32)
-    a[..., 1::3] = 0.6 * np.sin(2 * np.pi * 1.5 * t)
-    a[..., 2::3] = -0.6 * np.sin(2 * np.pi * 1.5 * t)
-    a[:, 1, 0::3] = 0.3 * np.sin(2 * np.pi * 1.0 * t)
+    amplitude = np.linspace(0.2, 0.6, N)[:, None]
+    a = np.zeros((N, 12), np.float32)
+    a[:, 1::3] = amplitude * np.sin(2 * np.pi * 1.5 * t)
+    a[:, 2::3] = -amplitude * np.sin(2 * np.pi * 1.5 * t)
+    a[1::2, 0::3] = 0.3 * np.sin(2 * np.pi * 1.0 * t)
     return jnp.asarray(a)
 
 
-def test_both_engines_build_the_same_observation_from_the_same_state(plane):
+def test_both_engines_build_the_same_observation_from_the_same_state(eval_env, flat_params,
+                                                                       plane):
     """An MJX step's qpos / qvel, put into the MjData and read back as the mujoco engine reads
     them, give finish_step the MJX step's observation, and MuJoCo's collider sees the same feet
     on the ground as MJX's."""
-    engine, params = plane["engine"], plane["params"]
+    engine = plane["engine"]
     before = plane["start"]
     for k in range(10):
-        before = plane["mjx_step"](params, before, sine_action(k))
+        before = eval_env.step(flat_params, before, sine_action(k))
     action = sine_action(10)
-    after = plane["mjx_step"](params, before, action)
-    qpos = np.asarray(after.data.qpos, np.float64).reshape(ROBOTS, -1)
-    qvel = np.asarray(after.data.qvel, np.float64).reshape(ROBOTS, -1)
+    after = eval_env.step(flat_params, before, action)
+    qpos, qvel = np.asarray(after.data.qpos, np.float64), np.asarray(after.data.qvel, np.float64)
     for n, data in enumerate(engine.datas):
         data.qpos[:], data.qvel[:] = qpos[n], qvel[n]
         mujoco.mj_forward(engine.models[0], data)
     read = lambda field: np.stack([getattr(d, field) for d in engine.datas])[None]  # noqa: E731
     touching = np.stack([engine.touching(d) for d in engine.datas])[None]
-    mine = engine.finish(params, before, action, read("qpos").astype(np.float32),
-                         read("qvel").astype(np.float32), np.asarray(after.torques), touching)
-    np.testing.assert_allclose(np.asarray(mine.obs), np.asarray(after.obs), atol=1e-6)
-    assert np.abs(np.asarray(after.obs)[..., 48:]).max() > 0.1  # the height scan is not all 0
+    mine = engine.finish(plane["params"], with_map_axis(before), action[None],
+                         read("qpos").astype(np.float32), read("qvel").astype(np.float32),
+                         np.asarray(after.torques)[None], touching)
+    np.testing.assert_allclose(np.asarray(mine.obs[0]), np.asarray(after.obs), atol=1e-6)
+    assert np.abs(np.asarray(after.obs)[:, 48:]).max() > 0.1  # the height scan is not all 0
     assert np.asarray(after.last_contact).all()  # standing: every foot down in MJX ...
-    np.testing.assert_array_equal(np.asarray(mine.last_contact), np.asarray(after.last_contact))
+    np.testing.assert_array_equal(np.asarray(mine.last_contact[0]),  # ... and in MuJoCo
+                                  np.asarray(after.last_contact))
     assert not np.asarray(mine.terminated).any()
 
 
-def test_both_engines_walk_alike_on_a_plane(plane):
+def test_both_engines_walk_alike_on_a_plane(eval_env, flat_params, plane):
     """The same start and actions for 1 s: trunk and joints stay within HEIGHT_TOL, XY_TOL and
     JOINT_TOL of each other (the solvers differ: 1 MJX iteration, 100 in plain MuJoCo)."""
     engine, params = plane["engine"], plane["params"]
-    mjx_state = mujoco_state = plane["start"]
+    mjx_state, mujoco_state = plane["start"], with_map_axis(plane["start"])
     gap = np.zeros(3)
     for k in range(STEPS):
-        mjx_state = plane["mjx_step"](params, mjx_state, sine_action(k))
-        mujoco_state = engine.step(params, mujoco_state, sine_action(k))
-        a, b = np.asarray(mjx_state.data.qpos), np.asarray(mujoco_state.data.qpos)
-        gap = np.maximum(gap, [np.abs(a[..., 2] - b[..., 2]).max(),
-                               np.abs(a[..., :2] - b[..., :2]).max(),
-                               np.abs(a[..., 7:] - b[..., 7:]).max()])
+        mjx_state = eval_env.step(flat_params, mjx_state, sine_action(k))
+        mujoco_state = engine.step(params, mujoco_state, sine_action(k)[None])
+        a, b = np.asarray(mjx_state.data.qpos), np.asarray(mujoco_state.data.qpos[0])
+        gap = np.maximum(gap, [np.abs(a[:, 2] - b[:, 2]).max(), np.abs(a[:, :2] - b[:, :2]).max(),
+                               np.abs(a[:, 7:] - b[:, 7:]).max()])
+    print(f"largest gap: trunk height {gap[0]:.4f} m, xy {gap[1]:.4f} m, joints {gap[2]:.4f} rad")
     assert gap[0] < HEIGHT_TOL and gap[1] < XY_TOL and gap[2] < JOINT_TOL, gap
-    heights = np.asarray(mujoco_state.data.qpos[..., 2])
-    assert (heights > 0.2).all()  # still standing after 1 s of bobbing
+    assert (np.asarray(mujoco_state.data.qpos[..., 2]) > 0.2).all()  # still standing after 1 s
     assert not np.asarray(mujoco_state.terminated).any()
-    assert np.asarray(mujoco_state.step_count).tolist() == [[STEPS] * ROBOTS]
+    assert np.asarray(mujoco_state.step_count).tolist() == [[STEPS] * N]
 
 
 def test_the_mujoco_engine_refuses_a_randomised_robot():

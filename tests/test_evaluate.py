@@ -319,6 +319,7 @@ def test_end_to_end_in_plain_mujoco(random_checkpoints, tmp_path):
                                       "physics": f"plain MuJoCo {mujoco.__version__} (mj_step)",
                                       "solver_iterations": 100, "ls_iterations": 50}
     assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 --methods 4 6 ")
+    assert data["meta"]["threads"] == 2
     assert "--engine mujoco --workers 2" in data["meta"]["command"]
     for m in ("4", "6"):
         r = data["methods"][m]
