@@ -226,7 +226,10 @@ def make_networks(actor_hidden, critic_hidden):
 # ----------------------------------------------------------------------------------------------
 
 def normalizer_init(size: int = OBS_SIZE) -> Normalizer:
-    return Normalizer(mean=jnp.zeros(size), var=jnp.ones(size), count=jnp.asarray(1e-4))
+    # a strong float32 count, as a restored checkpoint's is: a weakly typed one would give a fresh
+    # run and its resumes two compiled iterations (two compilation-cache entries)
+    return Normalizer(mean=jnp.zeros(size), var=jnp.ones(size),
+                      count=jnp.asarray(1e-4, jnp.float32))
 
 
 def normalizer_update(norm: Normalizer, batch: jax.Array) -> Normalizer:

@@ -10,7 +10,7 @@
 # Each call trains the first unfinished stage for at most CHUNK_S seconds: each of its runs that
 # has not reached its end resumes its checkpoint.msgpack (or starts), and is stopped with SIGTERM
 # when the chunk ends (the trainers checkpoint within seconds); a finished run is skipped. Call it
-# again until it exits 0. A call takes CHUNK_S plus up to about 45 s (checks, the stop, packing).
+# again until it exits 0. A call takes CHUNK_S plus up to about a minute (checks, stop, packing).
 # Exit status: 0 all trained and installed; 3 the chunk ended with training left (call again);
 # 1 a trainer failed (the line names its log); 2 bad input (nothing started).
 # Variables (all optional):
@@ -27,6 +27,7 @@
 #                  selector.msgpack, log.csv, curve.png, choices.md/png, train.log: not the robots'
 #                  envstate.msgpack) are packed into $OUT/<run>.tar and train_all.csv copied there:
 #                  unpack the tars into RUNS on another machine to go on there.
+# Relative paths are taken from the repository root, where the script runs.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 chunk=${1:-${CHUNK_S:-540}}

@@ -54,7 +54,7 @@ def test_a_failing_trainer_fails_the_call(tmp_path):
         log = runs / f"ppo_{speed}" / "train.log"
         assert f"error: ppo_{speed} exited with status 2: see {log}" in r.stderr
         text = log.read_text()
-        assert text.startswith(f"=== ") and f"python ppo_expert.py --speed {speed} --out-dir " in text
+        assert text.startswith("=== ") and f"python ppo_expert.py --speed {speed} --out-dir " in text
         assert "error: JAX found no accelerator" in text
         with tarfile.open(out / f"ppo_{speed}.tar") as tar:
             assert tar.getnames() == [f"ppo_{speed}/train.log"]

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -32,6 +33,7 @@ from flax import traverse_util
 from scipy import integrate, stats
 
 from conftest import check_tier_error
+import go1_env
 import ppo_expert
 from ppo_expert import Args, CheckpointError
 
@@ -261,6 +263,20 @@ def test_resume_without_envstate_starts_fresh_episodes(ppo_runs, run_train, tmp_
     assert meta["wall_time_s"] > before["wall_time_s"]
     saved = ppo_expert.read_blob(ppo_runs.two / "envstate.msgpack")["state"]
     assert saved["obs"].shape == (4, 235)  # the file it lacked held the robots of iteration 2
+
+
+def test_a_resume_runs_the_program_of_a_fresh_run(ppo_runs):
+    """Every leaf of a restored TrainState has a fresh run's type (dtype, shape, weak type), so a
+    resume compiles the fresh run's iteration: one compilation-cache entry serves both."""
+    args = Args(**TINY, total_timesteps=4 * STEPS)
+    env, env_params = go1_env.make_env(args.env)
+    init, _ = ppo_expert.make_train(args, env, ppo_expert.make_mesh())
+    fresh = init(jax.random.PRNGKey(args.seed), env_params)
+    ckpt = ppo_runs.two / "checkpoint.msgpack"
+    restored, exact = ppo_expert.restore_train_state(ppo_expert.read_blob(ckpt),
+                                                     ckpt.with_name("envstate.msgpack"), fresh, env_params)
+    kinds = lambda ts: [(x.dtype, x.shape, x.weak_type) for x in jax.tree.leaves(ts)]  # noqa: E731
+    assert exact and kinds(restored) == kinds(fresh)
 
 
 def test_resume_names_the_env_settings_that_differ(ppo_runs):
