@@ -57,7 +57,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import tyro
 from flax import serialization, struct
 
 import go1_env
@@ -1191,7 +1190,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
     try:
         argv = sys.argv[1:] if argv is None else list(argv)
-        args = tyro.cli(Args, args=argv, default=recipe(experts_flag(argv)))
+        args = terrain_lib.parse_cli(Args, argv, default=recipe(experts_flag(argv)))
         go1_env.check_ranges(args)
         try:
             terrain_lib.tier_row(args.expert_speed)

@@ -39,7 +39,6 @@ name the engine and its solver settings.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import datetime
@@ -1412,30 +1411,11 @@ def out_dir(args: Args) -> Path:
     return Path("results", "mujoco") if args.engine == "mujoco" else Path("results")
 
 
-def tyro_cli(cls, argv: Optional[Sequence[str]]):
-    """tyro.cli, with tyro's own refusals (a value outside a flag's choices, an unknown flag) as
-    one `error: ...` line on stderr, exit 2: tyro draws a box of several lines, of which the
-    first (the title) and everything from the first rule on are left out."""
-    import tyro
-
-    box = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(box):
-            return tyro.cli(cls, args=argv)
-    except SystemExit as e:
-        if not e.code:  # --help
-            raise
-        lines = [line.strip("│╭╮╰╯ ") for line in box.getvalue().splitlines()[1:]]
-        text = lines[:next((i for i, line in enumerate(lines) if set(line) <= {"─"}), len(lines))]
-        print(f"error: {' '.join(text) or 'invalid command line (see --help)'}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
-    args = tyro_cli(Args, argv)
     try:
+        args = terrain_lib.parse_cli(Args, argv)
         go1_env.check_ranges(args)
         if not args.seeds or not args.methods:
             raise EnvError("--seeds and --methods each need at least one value")

@@ -1,6 +1,6 @@
 """Watch the dual layer walk: route videos side by side with a fixed command, or MuJoCo's viewer.
 
-    python play.py --video                 # runs/play/route0_map1006.mp4 (+ --gif PATH for a GIF)
+    python play.py --video                 # runs/play/route4_map1008.mp4 (+ --gif PATH for a GIF)
     python play.py --viewer                # interactive: Up/Down change the speed, Home: selector
 
 --video rolls each evaluation route out in MJX the way evaluate.py does (the paper's Table 4
@@ -38,7 +38,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 
 import ddqn_speed  # noqa: E402
 import go1_env  # noqa: E402
@@ -57,13 +56,14 @@ class Args:
     """Open MuJoCo's interactive viewer on the first route instead (needs a display). Keys: Up /
     Down a faster / slower fixed command (0.5 / 1.5 / 2.5 / 3.5 m/s, each with its expert), Home
     the selector chooses again, End back to the start (the viewer's own keys keep their use)."""
-    routes: tuple[int, ...] = (0,)
+    routes: tuple[int, ...] = (4,)
     """Routes: the tile row (0-6) of the start on the map's first column, as in evaluate.py."""
-    map_seed: int = 1006
-    """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). On the
-    default route the fixed 3.5 m/s command fell in evaluate.py's Table 4 run and the dual
-    layer did not (results/table4.json lists every fall); the noise draws here are play.py's
-    own, so a route's outcome may differ from the table's."""
+    map_seed: int = 1008
+    """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). The default
+    route is Figure 5's: in `python evaluate.py`'s Table 4 run with the shipped policies the
+    fixed 3.5 m/s command fell there and the dual layer did not (results/table4.json lists every
+    fall); the noise draws here are play.py's own, so a route's outcome may differ from the
+    table's."""
     seconds: float = 10.0
     """Length of a route (s); evaluate.py's routes are 10 s."""
     compare_speed: float = 3.5
@@ -107,7 +107,7 @@ class Args:
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
-    args = tyro.cli(Args, args=argv)
+    args = terrain_lib.parse_cli(Args, argv)
     try:
         go1_env.check_ranges(args)
         if args.video and args.viewer:

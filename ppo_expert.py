@@ -47,7 +47,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import tyro
 from flax import serialization, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
@@ -970,7 +969,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
     try:
-        args = tyro.cli(Args, args=argv)
+        args = terrain_lib.parse_cli(Args, argv)
         go1_env.check_ranges(args)
         terrain_lib.tier_row(args.speed)
         if args.num_envs % args.num_minibatches:

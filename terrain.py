@@ -58,6 +58,30 @@ def _bound(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
+def parse_cli(cls, argv: Optional[Sequence[str]] = None, **kwargs):
+    """tyro.cli(cls, args=argv, **kwargs), with tyro's own refusals (an unknown flag, a value
+    outside a flag's choices or of the wrong type) as one `error: ...` line on stderr and exit 2,
+    as every script's range checks refuse: tyro draws a box of several lines, of which the first
+    (the title) and everything from the first rule on are left out. --help still exits 0."""
+    import contextlib
+    import io
+
+    import tyro
+
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(cls, args=argv, **kwargs)
+    except SystemExit as e:
+        if not e.code:  # --help
+            raise
+        lines = [line.strip("│╭╮╰╯ ") for line in box.getvalue().splitlines()[1:]]
+        text = lines[:next((i for i, line in enumerate(lines) if set(line) <= {"─"}), len(lines))]
+        print(f"error: {' '.join(t for t in text if t) or 'invalid command line (see --help)'}",
+              file=sys.stderr)
+        raise SystemExit(2)
+
+
 def range_violation(obj, prefix: str = "--") -> Optional[str]:
     """The first numeric field of a config dataclass (or of a dataclass nested in it) outside the
     inclusive range its class declares in `RANGES`, as one line naming the command-line flag
@@ -484,7 +508,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     import tyro
 
     try:
-        args = tyro.cli(Args, args=argv, config=(tyro.conf.FlagConversionOff, tyro.conf.OmitArgPrefixes))
+        args = parse_cli(Args, argv, config=(tyro.conf.FlagConversionOff, tyro.conf.OmitArgPrefixes))
         message = range_violation(args.terrain)  # the terrain's flags carry no prefix here
         if message:
             raise TerrainError(message)

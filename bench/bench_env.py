@@ -32,6 +32,7 @@ import jax.numpy as jnp
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import go1_env  # noqa: E402
 from go1_env import EnvConfig, NUM_ACTIONS  # noqa: E402
+import terrain as terrain_lib  # noqa: E402
 from terrain import TerrainConfig  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
@@ -144,9 +145,7 @@ def main(args: Args) -> None:
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work."""
-    import tyro
-
-    args = tyro.cli(Args, args=argv)
+    args = terrain_lib.parse_cli(Args, argv)
     try:
         go1_env.check_ranges(args)
         if not args.contacts or set(args.contacts) - set(go1_env.CONTACT_GEOMS):

@@ -135,9 +135,7 @@ def run(args: Args) -> dict:
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range check; a bad flag prints one line `error: ...` to stderr
     and exits 2 (tyro's own code), before any work."""
-    import tyro
-
-    args = tyro.cli(Args, args=argv)
+    args = terrain_lib.parse_cli(Args, argv)
     try:
         go1_env.check_ranges(args)
         if not args.seeds:

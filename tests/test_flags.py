@@ -149,3 +149,27 @@ def test_refusal_in_a_real_process(script, argv, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: "), out.stderr
     assert argv[0].lstrip("-") in lines[0].replace("_", "-"), out.stderr
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_tyros_own_refusals_are_one_line(script, tmp_path, monkeypatch, capsys):
+    """An unknown flag and a value outside a flag's choices (or of the wrong type) are refused
+    like a range: exit 2, one `error: ...` line that names the flag, nothing written."""
+    monkeypatch.chdir(tmp_path)
+    module = load(script)
+    cases = [(["--no-such-flag", "1"], "no-such-flag")]
+    if script == "terrain.py":
+        cases.append((["--layout", "bogus"], "layout"))
+    elif script == "evaluate.py":
+        cases += [(["--engine", "bogus"], "engine"), (["--env-bogus"], "env-bogus")]
+    elif script in ("ppo_expert.py", "ddqn_speed.py"):
+        cases += [(["--env.randomize", "sometimes"], "randomize"), (["--env.contacts", "all"], "contacts"),
+                  (["--seed", "one"], "seed")]
+    for argv, name in cases:
+        with pytest.raises(SystemExit) as e:
+            module.parse_args(argv)
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert e.value.code == 2 and len(lines) == 1, (script, argv, err)
+        assert lines[0].startswith("error: ") and name in lines[0], (script, argv, err)
+    assert not list(tmp_path.iterdir())
