@@ -412,6 +412,7 @@ class MujocoEngine:
         n, threads = len(self.datas), min(workers or os.cpu_count() or 1, len(self.datas))
         edges = np.linspace(0, n, threads + 1).astype(int)
         self.chunks = list(zip(edges[:-1], edges[1:]))  # each thread's robots, flat index
+        self.pool = ThreadPoolExecutor(len(self.chunks))  # one pool for every step
         hfield = env.mj_model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
         self.ground = int(np.flatnonzero(hfield)[0])  # the terrain geom
         self.ngeom = env.mj_model.ngeom
@@ -423,15 +424,12 @@ class MujocoEngine:
     def finish_one(self, params, state, action, qpos, qvel, tau, touching):
         """finish_step of one robot from MuJoCo's physics state: qpos, qvel after the step, tau
         the torques of its last substep, touching [ngeom] the geoms that touch the terrain."""
-        env = self.env
-        contacts = (touching[env.foot_geoms], touching[env.penalised_geoms].any(axis=-1),
-                    touching[env.trunk_geoms].any())
         data = state.data.replace(qpos=qpos, qvel=qvel, ctrl=tau)
-        return env.finish_step(params, state, action, data, contacts)
+        return self.env.finish_step(params, state, action, data, self.env.contact_groups(touching))
 
     def touching(self, data: mujoco.MjData) -> np.ndarray:
         """[ngeom] bool: the geoms in contact with the terrain (penetration < 0), as
-        Go1Env.geom_contacts reads MJX's contacts."""
+        Go1Env.touching_geoms reads MJX's contacts."""
         con = data.contact
         pairs = con.geom[con.dist < 0.0]
         pairs = pairs[(pairs == self.ground).any(axis=1)]
@@ -462,15 +460,14 @@ class MujocoEngine:
         flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  (views: written in place)
         touching = np.zeros(self.shape + (self.ngeom,), bool)
         steps = self.env.cfg.n_substeps
-        with ThreadPoolExecutor(len(self.chunks)) as pool:
-            for i in range(steps):
-                tau = np.asarray(self.torque(state, target, np.int32(i), qpos.astype(np.float32),
-                                             qvel.astype(np.float32)), np.float64)
-                contacts = flat(touching) if i == steps - 1 else None
-                jobs = [pool.submit(self.advance, lo, hi, flat(tau), flat(qpos), flat(qvel),
-                                    i == 0, contacts) for lo, hi in self.chunks]
-                for job in jobs:
-                    job.result()
+        for i in range(steps):
+            tau = np.asarray(self.torque(state, target, np.int32(i), qpos.astype(np.float32),
+                                         qvel.astype(np.float32)), np.float64)
+            contacts = flat(touching) if i == steps - 1 else None
+            jobs = [self.pool.submit(self.advance, lo, hi, flat(tau), flat(qpos), flat(qvel),
+                                     i == 0, contacts) for lo, hi in self.chunks]
+            for job in jobs:
+                job.result()
         return self.finish(params, state, action, qpos.astype(np.float32),
                            qvel.astype(np.float32), tau.astype(np.float32), touching)
 

@@ -821,9 +821,9 @@ class Go1Env:
         return jnp.array([level, column], jnp.int32)
 
     # -- step ---------------------------------------------------------------------------------
-    # `step` is `motor_targets`, then per 0.004 s substep `substep_torque` and one physics step,
-    # then `finish_step`. evaluate.py's plain-MuJoCo engine runs the same functions around
-    # mujoco.mj_step, so both engines share the control law, observation, reward and ends.
+    # `step` is `physics` (`motor_targets`, then per 0.004 s substep `substep_torque` and one
+    # mjx.step), then `finish_step`. evaluate.py's plain-MuJoCo engine runs the same functions
+    # around mujoco.mj_step, so both engines share the control law, observation, reward and ends.
 
     def motor_targets(self, action: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(the clipped action, its PD targets q* = q_default + action_scale * action)."""
@@ -850,22 +850,28 @@ class Go1Env:
         low = jnp.where(qd < 0, -limit * speed, -limit)
         return jnp.clip(tau, low, high)
 
-    def geom_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
-        """Whether each geom of `geoms` (any shape) touches the terrain (penetration < 0)."""
+    def touching_geoms(self, data: mjx.Data) -> jax.Array:
+        """[ngeom] bool: the geoms that touch the terrain (a contact with penetration < 0); the
+        robot never collides with itself, so every contact is with the terrain."""
         contact = data._impl.contact  # MJX-JAX keeps its contacts here (Warp would not)
-        touching = contact.dist < 0.0  # [ncon]
-        ids = jnp.asarray(geoms.reshape(-1))
-        hit = (contact.geom[:, :, None] == ids[None, None, :]).any(axis=1) & touching[:, None]
-        return hit.any(axis=0).reshape(geoms.shape)
+        touching = (contact.dist < 0.0).astype(jnp.int32)  # [ncon]
+        hit = jnp.zeros(self.mj_model.ngeom, jnp.int32)
+        hit = hit.at[contact.geom[:, 0]].max(touching).at[contact.geom[:, 1]].max(touching)
+        return hit > 0
+
+    def contact_groups(self, touching: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(feet [4], legs touching with a penalised sphere [4], any trunk sphere []) from a
+        [ngeom] mask of the geoms on the terrain (MJX's `touching_geoms`, or plain MuJoCo's)."""
+        return (touching[self.foot_geoms], touching[self.penalised_geoms].any(axis=-1),
+                touching[self.trunk_geoms].any())
 
     def contacts(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """(feet [4], legs touching with a penalised sphere [4], any trunk sphere []) on the terrain."""
-        return (self.geom_contacts(data, self.foot_geoms),
-                self.geom_contacts(data, self.penalised_geoms).any(axis=-1),
-                self.geom_contacts(data, self.trunk_geoms).any())
+        """`contact_groups` of an MJX physics state."""
+        return self.contact_groups(self.touching_geoms(data))
 
-    def step(self, params: EnvParams, state: State, action: jax.Array) -> State:
-        """One 0.02 s policy step: 5 PD substeps of physics, then observation, reward, done."""
+    def physics(self, params: EnvParams, state: State, action: jax.Array) -> tuple[jax.Array, mjx.Data]:
+        """The physics of one policy step: (the clipped action, the MJX state after its 5 PD
+        substeps on the episode's model)."""
         action, target = self.motor_targets(action)
         model = self.episode_model(params.model, state.dynamics)
 
@@ -874,6 +880,11 @@ class Go1Env:
             return mjx.step(model, data.replace(ctrl=tau)), None
 
         data, _ = jax.lax.scan(substep, state.data, jnp.arange(self.cfg.n_substeps))
+        return action, data
+
+    def step(self, params: EnvParams, state: State, action: jax.Array) -> State:
+        """One 0.02 s policy step: 5 PD substeps of physics, then observation, reward, done."""
+        action, data = self.physics(params, state, action)
         return self.finish_step(params, state, action, data, self.contacts(data))
 
     def finish_step(self, params: EnvParams, state: State, action, data, contacts) -> State:

@@ -9,8 +9,8 @@ For each collision set and batch size it measures
     termination, pushes, auto-reset) with random actions, vmapped and scanned for --steps policy
     steps, the robots' dynamics randomised per episode as in training (--randomize);
   - the physics floor: the physics part of that step alone, on the same model, terrain, robots
-    and actions: `motor_targets`, the episode's model (`episode_model`), then per substep
-    `substep_torque` and `mjx.step` (no observation, reward, push or reset), in policy steps/s;
+    and actions: `Go1Env.physics` (the targets, the episode's model, per substep
+    `substep_torque` and `mjx.step`; no observation, reward, push or reset), in policy steps/s;
   - compile time of the env program, and its device memory from XLA's memory analysis
     (arguments + outputs + temporaries).
 Timings are the median of --repeats calls after one warm-up call, each ended by block_until_ready.
@@ -27,14 +27,12 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal, Optional, Sequence
 
 import jax
-import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import go1_env  # noqa: E402
 from go1_env import EnvConfig, NUM_ACTIONS  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
 from terrain import TerrainConfig  # noqa: E402
-from mujoco import mjx  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -78,15 +76,8 @@ def bench_one(args: Args, contacts: str, n: int) -> dict:
     step = jax.vmap(env.step, (None, 0, 0))
 
     def physics(params, state, action):
-        """`Go1Env.step` up to `finish_step`: the targets, the episode's model, the substeps."""
-        action, target = env.motor_targets(action)
-        model = env.episode_model(params.model, state.dynamics)
-
-        def substep(data, i):
-            tau = env.substep_torque(state, target, i, data.qpos, data.qvel)
-            return mjx.step(model, data.replace(ctrl=tau)), None
-
-        data, _ = jax.lax.scan(substep, state.data, jnp.arange(cfg.n_substeps))
+        """`Go1Env.step` up to `finish_step` (`Go1Env.physics`)."""
+        action, data = env.physics(params, state, action)
         return state.replace(data=data, last_action=action)
 
     def run(step_fn):

@@ -516,9 +516,9 @@ def _quat_rpy(roll, pitch, yaw):
                      cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
 
-def test_geom_contacts_match_mujoco(eval_env, flat_params, flat_terrain):
+def test_touching_geoms_match_mujoco(eval_env, flat_params, flat_terrain):
     """Which feet, penalised leg spheres and trunk spheres touch the ground, read from MJX contacts by
-    geom_contacts, equals plain MuJoCo's contact list for the same poses on flat ground."""
+    touching_geoms, equals plain MuJoCo's contact list for the same poses on flat ground."""
     env = eval_env.env
     home = np.asarray(env.default_pose, np.float64)
     # trunk origin to the bottom of the rear feet / of the rear knees at the default pose (m); the
@@ -540,7 +540,8 @@ def test_geom_contacts_match_mujoco(eval_env, flat_params, flat_terrain):
 
     def contacts(q):
         data = mjx.forward(flat_params.model, flat_params.data0.replace(qpos=q))
-        return tuple(env.geom_contacts(data, g) for g in groups)
+        touching = env.touching_geoms(data)
+        return tuple(touching[g] for g in groups)
 
     got = [np.asarray(c) for c in jax.jit(jax.vmap(contacts))(jnp.asarray(qpos, jnp.float32))]
 
