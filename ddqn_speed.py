@@ -26,8 +26,14 @@ Where this differs from the paper, which gives neither its DQN settings nor its 
     up; the single-expert one observes at the training noise throughout.
   - Training runs on four 7x7 maps of the paper's mixed layout, tile difficulty drawn over [0, 1].
 
-Outputs in --out-dir: checkpoint.msgpack (all a --resume needs), selector.msgpack (what evaluation
-loads: `load_selector`, `q_values`), log.csv, curve.png, and choices.md / choices.png (the greedy
+Beyond the paper, three flags change what the selector sees, how often it decides and what a fall
+costs: --look-ahead-m (its own height scan up to that far along the heading, `selector_obs`),
+--decision-steps (10 = 5 Hz) and --fall-penalty. SELECTOR_VARIANTS names the combinations that
+scripts/train_all.sh trains and `evaluate.py --ablation` compares with the paper's selector.
+
+Outputs in --out-dir: checkpoint.msgpack (what a --resume needs) and envstate.msgpack (its robots,
+for a resume that goes on bit for bit), selector.msgpack (what evaluation loads: `load_selector`,
+`selector_obs`, `q_values`), log.csv, curve.png, and choices.md / choices.png (the greedy
 selector's speed per terrain type). SIGINT / SIGTERM checkpoint and stop within seconds.
 """
 
@@ -66,7 +72,7 @@ from ppo_expert import load_policy, policy_action
 from terrain import TERRAIN_TYPES, TIERS, TerrainConfig, TerrainError
 
 DECISION_STEPS = 20
-"""Policy steps (0.02 s) per selector decision: 2.5 Hz, as in the paper."""
+"""Policy steps (0.02 s) per selector decision by default: 2.5 Hz, as in the paper."""
 
 SELECTOR_RECIPES = {
     # method 6: each episode draws its observation-noise scale over [0, 1] x the experts' training
@@ -78,6 +84,27 @@ SELECTOR_RECIPES = {
 }
 """The env settings of each selector kind's defaults, those of the shipped selector of that kind
 (assets/selectors/<kind>): `python ddqn_speed.py --experts <kind>` alone trains its recipe."""
+
+
+SELECTOR_VARIANTS = {
+    # its own 3 m height scan (90 points on three lines), so that at 3.5 m/s about two decisions
+    # see a hard tile before the robot reaches it; the experts' scan reaches 0.8 m
+    "look": ("--look-ahead-m", "3.0"),
+    # 5 Hz: half the 1.4 m a 3.5 m/s robot covers between two of the paper's decisions; the same
+    # discount per second (0.975^2 = 0.95 per 0.4 s)
+    "fast": ("--decision-steps", "10", "--gamma", "0.975"),
+    # a fall costs 10 on top of the rewards it ends: about half of a running robot's value
+    # (1 / (1 - 0.95) = 20 at Eq. 4's best)
+    "fall": ("--fall-penalty", "10"),
+    # training tiles drawn over the harder half of their rows' range, [0.5, 1]
+    "hard": ("--env.terrain.eval-difficulty", "0.5", "1"),
+    "all": ("--look-ahead-m", "3.0", "--decision-steps", "10", "--gamma", "0.975",
+            "--fall-penalty", "10", "--env.terrain.eval-difficulty", "0.5", "1"),
+}
+"""Selectors over the four experts beyond the paper's, by name: the flags each adds to `python
+ddqn_speed.py`. scripts/train_all.sh trains each into runs/ddqn_<name> and installs it into
+assets/selectors/<name>/; evaluate.py's --variants gives each its row and --ablation compares
+them (docs/experiments.md)."""
 
 
 def recipe_env(experts: str) -> EnvConfig:
@@ -131,6 +158,22 @@ class Args:
     sigma: float = 8.0
     """sigma_tracking of Eq. 4 (m^2/s^2): rewards 1 / 0.78 / 0.37 / 0.11 for steady 3.5 / 2.5 /
     1.5 / 0.5 m/s."""
+    decision_steps: int = DECISION_STEPS
+    """Policy steps (0.02 s) per decision: 20 = the paper's 2.5 Hz, 10 = 5 Hz. v_1, v_2 of Eq. 4
+    are the window's two halves, and --gamma discounts one decision."""
+    look_ahead_m: float = 0.0
+    """Reach of the selector's own height scan along the trunk's heading (m): a point every
+    --look-ahead-spacing-m from that spacing up to this reach on each of --look-ahead-lines,
+    appended to the experts' 235 observations (`selector_obs`); 0 = the paper's observation alone,
+    whose scan reaches 0.8 m ahead."""
+    look_ahead_spacing_m: float = 0.1
+    """Distance between the look-ahead scan's points along the heading (m)."""
+    look_ahead_lines: tuple[float, ...] = (-0.15, 0.0, 0.15)
+    """Lateral offsets of the look-ahead scan's lines from the trunk's centre line (m, left
+    positive): the feet's tracks and the centre."""
+    fall_penalty: float = 0.0
+    """Subtracted from the reward of the decision in which the robot falls; 0 = Eq. 4 alone, where
+    a fall costs only the rewards it ends."""
     huber_delta: float = 1.0
     """Huber-loss threshold on the TD error."""
     max_grad_norm: float = 10.0
@@ -170,9 +213,11 @@ class Args:
         num_maps=(1, 64), updates_per_iteration=(1, 100_000), batch_size=(1, 1_048_576),
         buffer_size=(1, 10_000_000), learning_starts=(0, 100_000), learning_rate=(1e-7, 1.0),
         gamma=(0.0, 1.0), tau=(0.0, 1.0), epsilon_start=(0.0, 1.0), epsilon_end=(0.0, 1.0),
-        exploration_fraction=(0.0, 1.0), sigma=(1e-3, 1e3), huber_delta=(1e-6, 1e6),
-        max_grad_norm=(1e-6, 1e6), q_hidden=(1, 8192), seed=(0, 2**31 - 1),
-        checkpoint_every_s=(0.0, 604_800.0), report_episodes=(0, 1_048_576))
+        exploration_fraction=(0.0, 1.0), sigma=(1e-3, 1e3), decision_steps=(2, 500),
+        look_ahead_m=(0.0, 10.0), look_ahead_spacing_m=(0.02, 2.0), look_ahead_lines=(-1.0, 1.0),
+        fall_penalty=(0.0, 1000.0), huber_delta=(1e-6, 1e6), max_grad_norm=(1e-6, 1e6),
+        q_hidden=(1, 8192), seed=(0, 2**31 - 1), checkpoint_every_s=(0.0, 604_800.0),
+        report_episodes=(0, 1_048_576))
 
     @property
     def speeds(self) -> tuple[float, ...]:
@@ -185,7 +230,19 @@ class Args:
 
     @property
     def decisions_per_iteration(self) -> int:
-        return self.env.max_steps // DECISION_STEPS
+        return self.env.max_steps // self.decision_steps
+
+    @property
+    def look_ahead_points(self) -> np.ndarray:
+        """[K, 2] points of the look-ahead scan in the trunk's yaw frame (x ahead), K = 0 without
+        one."""
+        return look_ahead_points(self.look_ahead_m, self.look_ahead_spacing_m,
+                                 self.look_ahead_lines)
+
+    @property
+    def obs_size(self) -> int:
+        """The selector's observation: the experts' 235 values, then the look-ahead scan."""
+        return OBS_SIZE + len(self.look_ahead_points)
 
     @property
     def run_dir(self) -> Path:
@@ -211,6 +268,22 @@ def experts_flag(argv: Sequence[str]) -> str:
     return kind if kind in SELECTOR_RECIPES else "four"
 
 
+def look_ahead_points(reach: float, spacing: float, lines: Sequence[float]) -> np.ndarray:
+    """[K, 2] (x, y) in the trunk's yaw frame: x = spacing, 2 spacing, ... up to reach (x-major),
+    y each of `lines`; [0, 2] for reach 0."""
+    xs = spacing * np.arange(1, int(np.floor(reach / spacing + 1e-6)) + 1)
+    return np.array([(x, y) for x in xs for y in lines], np.float32).reshape(-1, 2)
+
+
+def selector_obs(env: go1_env.Go1Env, points: np.ndarray, params, obs, qpos) -> jax.Array:
+    """One robot's selector observation: its expert observation obs [235] and the height scan at
+    `points` (look_ahead_points; exact, scaled as the experts' scan), [235 + K]."""
+    if len(points) == 0:
+        return obs
+    scan = env.height_scan(params, qpos, points) * go1_env.OBS_SCALES["height"]
+    return jnp.concatenate([obs, scan])
+
+
 def training_map_seeds(first_seed: int, num_maps: int) -> tuple[int, ...]:
     """Terrain seeds of a selector run's maps: first_seed, first_seed + 1, ..."""
     return tuple(first_seed + k for k in range(num_maps))
@@ -224,8 +297,8 @@ def training_map_seeds(first_seed: int, num_maps: int) -> tuple[int, ...]:
 class Normalizer:
     """Running mean and variance of the selector's observations (parallel Welford)."""
 
-    mean: jax.Array  # [235]
-    var: jax.Array  # [235]
+    mean: jax.Array  # [235 + K]
+    var: jax.Array  # [235 + K]
     count: jax.Array  # []
 
 
@@ -233,10 +306,10 @@ class Normalizer:
 class Replay:
     """Fixed-size ring buffer of transitions on the device."""
 
-    obs: jax.Array  # [B, 235]
+    obs: jax.Array  # [B, 235 + K] selector observations
     action: jax.Array  # [B] int
     reward: jax.Array  # [B]
-    next_obs: jax.Array  # [B, 235]
+    next_obs: jax.Array  # [B, 235 + K]
     terminal: jax.Array  # [B] 1.0 where the episode ended in a fall (no bootstrap)
     ptr: jax.Array  # [] next slot to write
     size: jax.Array  # [] filled slots
@@ -269,7 +342,7 @@ class TrainState:
 # ----------------------------------------------------------------------------------------------
 
 class QNetwork(nn.Module):
-    """ELU MLP: observation -> one value per speed command of TIERS."""
+    """ELU MLP: selector observation -> one value per speed command of TIERS."""
 
     hidden: Sequence[int]
 
@@ -281,7 +354,8 @@ class QNetwork(nn.Module):
 
 
 def q_values(q_hidden, params, normalizer: Normalizer, obs):
-    """Q of each speed command, obs [..., 235] -> [..., 4] (TIERS order); pure and jittable."""
+    """Q of each speed command, selector obs [..., 235 + K] -> [..., 4] (TIERS order); pure and
+    jittable."""
     return QNetwork(tuple(q_hidden)).apply({"params": params}, normalize(normalizer, obs))
 
 
@@ -334,9 +408,9 @@ def eq4_reward(v1, v2, sigma, target=TIERS[-1]):
     return jnp.exp(-(jnp.square(target - v1) + jnp.square(target - v2)) / sigma)
 
 
-def replay_init(capacity: int) -> Replay:
-    return Replay(obs=jnp.zeros((capacity, OBS_SIZE)), action=jnp.zeros(capacity, jnp.int32),
-                  reward=jnp.zeros(capacity), next_obs=jnp.zeros((capacity, OBS_SIZE)),
+def replay_init(capacity: int, obs_size: int = OBS_SIZE) -> Replay:
+    return Replay(obs=jnp.zeros((capacity, obs_size)), action=jnp.zeros(capacity, jnp.int32),
+                  reward=jnp.zeros(capacity), next_obs=jnp.zeros((capacity, obs_size)),
                   terminal=jnp.zeros(capacity), ptr=jnp.zeros((), jnp.int32),
                   size=jnp.zeros((), jnp.int32))
 
@@ -438,11 +512,15 @@ def over_maps(fn, robot_axes, map_axes=None):
 
 
 def decision_window(env: go1_env.Go1Env, actor_hidden, params, experts: Experts,
-                    state: go1_env.State, action, single_tier: Optional[int], sigma: float):
-    """Run one 0.4 s window for one robot after it chose `action` (a TIERS index).
+                    state: go1_env.State, action, single_tier: Optional[int], args: Args):
+    """Run one decision's window (args.decision_steps policy steps) for one robot after it chose
+    `action` (a TIERS index).
 
-    Returns the new state and (reward, next_obs, terminal, ended, speed): the robot's position is
-    frozen at the end of its episode, so a fall stops its distance where it fell."""
+    Returns the new state and (reward, next_obs, terminal, ended, speed): reward is Eq. 4 less
+    args.fall_penalty if it fell; next_obs the selector observation where the window (or the
+    episode, if it ended inside it) ended; the robot's position is frozen at the end of its
+    episode, so a fall stops its distance where it fell."""
+    steps = args.decision_steps
     speeds = jnp.asarray(TIERS)
     state = env.set_command(state, speeds[action])
     which = action if single_tier is None else jnp.asarray(single_tier)
@@ -451,25 +529,26 @@ def decision_window(env: go1_env.Go1Env, actor_hidden, params, experts: Experts,
     start = state.data.qpos[:2]
 
     def body(carry, t):
-        state, ended, fell, pos, final_obs, half = carry
+        state, ended, fell, final_qpos, final_obs, half = carry
         a = stacked_action(actor_hidden, experts, which[None], state.obs[None])[0]
         state = env.step(params, state, a)
         now_ended = ~ended & (state.terminated | state.truncated)
-        pos = jnp.where(ended, pos, state.data.qpos[:2])
+        final_qpos = jnp.where(ended, final_qpos, state.data.qpos)
         final_obs = jnp.where(ended, final_obs, state.obs)
         fell = fell | (now_ended & state.terminated)
         ended = ended | now_ended
-        half = jnp.where(t == DECISION_STEPS // 2 - 1, pos, half)
-        return (state, ended, fell, pos, final_obs, half), None
+        half = jnp.where(t == steps // 2 - 1, final_qpos[:2], half)
+        return (state, ended, fell, final_qpos, final_obs, half), None
 
-    init = (state, jnp.zeros((), bool), jnp.zeros((), bool), start, state.obs, start)
-    (state, ended, fell, pos, final_obs, half), _ = jax.lax.scan(body, init,
-                                                                 jnp.arange(DECISION_STEPS))
-    dt_half = DECISION_STEPS // 2 * env.cfg.ctrl_dt
+    init = (state, jnp.zeros((), bool), jnp.zeros((), bool), state.data.qpos, state.obs, start)
+    (state, ended, fell, final_qpos, final_obs, half), _ = jax.lax.scan(body, init,
+                                                                        jnp.arange(steps))
+    dt_half = steps // 2 * env.cfg.ctrl_dt
     v1 = jnp.dot(half - start, heading) / dt_half
-    v2 = jnp.dot(pos - half, heading) / dt_half
-    reward = eq4_reward(v1, v2, sigma)
-    return state, (reward, final_obs, fell.astype(jnp.float32), ended, 0.5 * (v1 + v2))
+    v2 = jnp.dot(final_qpos[:2] - half, heading) / dt_half
+    reward = eq4_reward(v1, v2, args.sigma) - args.fall_penalty * fell
+    next_obs = selector_obs(env, args.look_ahead_points, params, final_obs, final_qpos)
+    return state, (reward, next_obs, fell.astype(jnp.float32), ended, 0.5 * (v1 + v2))
 
 
 def make_maps(args: Args):
@@ -499,8 +578,10 @@ def make_train(args: Args, env: go1_env.Go1Env, actor_hidden):
     reset = over_maps(env.reset, (None, 0))
     reset_where = over_maps(env.reset_where, (None, 0, 0))
     window = over_maps(lambda p, ex, s, a: decision_window(env, actor_hidden, p, ex, s, a, single,
-                                                           args.sigma),
+                                                           args),
                        (None, None, 0, 0), (0, None, 0, 0))  # every map shares the experts
+    observe = over_maps(lambda p, o, q: selector_obs(env, args.look_ahead_points, p, o, q),
+                        (None, 0, 0))
     type_under = over_maps(env.tile_type_under, (None, 0))
     q_of = partial(q_values, args.q_hidden)
 
@@ -509,10 +590,12 @@ def make_train(args: Args, env: go1_env.Go1Env, actor_hidden):
 
     def init(key, env_params) -> TrainState:
         key, k_q, k_env = jax.random.split(key, 3)
-        q_params = QNetwork(tuple(args.q_hidden)).init(k_q, jnp.zeros((1, OBS_SIZE)))["params"]
+        q_params = QNetwork(tuple(args.q_hidden)).init(
+            k_q, jnp.zeros((1, args.obs_size)))["params"]
         return TrainState(q_params=q_params, target_params=q_params,
-                          opt_state=optimizer.init(q_params), normalizer=normalizer_init(),
-                          replay=replay_init(args.buffer_size),
+                          opt_state=optimizer.init(q_params),
+                          normalizer=normalizer_init(args.obs_size),
+                          replay=replay_init(args.buffer_size, args.obs_size),
                           env_state=start_robots(env_params, k_env, n), ep_return=jnp.zeros((m, n)),
                           key=key, iteration=jnp.zeros((), jnp.int32),
                           updates=jnp.zeros((), jnp.int32))
@@ -520,7 +603,7 @@ def make_train(args: Args, env: go1_env.Go1Env, actor_hidden):
     def decide(q_params, normalizer, env_params, experts, env_state, eps, key):
         """One decision of every robot: choose, run the window; ended robots are not reset yet."""
         k_explore, k_rand = jax.random.split(key)
-        obs = env_state.obs  # [M, N, 235]
+        obs = observe(env_params, env_state.obs, env_state.data.qpos)  # [M, N, 235 + K]
         greedy = jnp.argmax(q_of(q_params, normalizer, obs), axis=-1)
         random = jax.random.randint(k_rand, greedy.shape, 0, len(TIERS))
         action = jnp.where(jax.random.uniform(k_explore, greedy.shape) < eps, random, greedy)
@@ -627,14 +710,15 @@ def make_train(args: Args, env: go1_env.Go1Env, actor_hidden):
 
 MAGIC = b"GO1CKPT1"
 CHECKPOINT_FORMAT = "dual-layer-go1/ddqn-checkpoint/1"
-SELECTOR_FORMAT = "dual-layer-go1/ddqn-selector/2"
+SELECTOR_FORMAT = "dual-layer-go1/ddqn-selector/3"
 REPLAY_SAVE_LIMIT = 256 * 2**20
 """Bytes; a larger replay buffer (the default one holds 750 MB) is not saved: writing it would
 take longer than a stop may, and a resumed run refills it."""
-RUN_FILES = ("checkpoint.msgpack", "selector.msgpack", "policy.msgpack", "log.csv")
+RUN_FILES = ("checkpoint.msgpack", "envstate.msgpack", "selector.msgpack", "policy.msgpack",
+             "log.csv")
 """Any of these in a folder means it holds a run (of this script or ppo_expert.py)."""
-OUTPUTS = ("checkpoint.msgpack", "selector.msgpack", "log.csv", "curve.png", "choices.md",
-           "choices.png")
+OUTPUTS = ("checkpoint.msgpack", "envstate.msgpack", "selector.msgpack", "log.csv", "curve.png",
+           "choices.md", "choices.png")
 """What this script writes into its --out-dir (and --overwrite deletes)."""
 
 
@@ -669,23 +753,27 @@ def to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-def net_description(q_hidden) -> dict:
-    return {"obs_size": OBS_SIZE, "commands": list(TIERS), "q_hidden": list(q_hidden),
-            "activation": "elu"}
+def net_description(args: Args) -> dict:
+    """What a selector file's Q-network reads and means: its observation (the experts' 235
+    values and the look-ahead points), its decision period, its commands and widths."""
+    return {"obs_size": args.obs_size, "look_ahead_points": args.look_ahead_points.tolist(),
+            "decision_steps": args.decision_steps, "commands": list(TIERS),
+            "q_hidden": list(args.q_hidden), "activation": "elu"}
 
 
-def save_selector(path, args_json: str, speeds, q_params, normalizer: Normalizer,
-                  trained_over: list[dict], meta: dict) -> None:
+def save_selector(path, args: Args, q_params, normalizer: Normalizer, trained_over: list[dict],
+                  meta: dict) -> None:
     """The light file evaluation loads (about 1.2 MB at the default widths): the online Q-network,
-    its observation normaliser, the widths, the experts' speeds and the sha256 of each expert file
-    it was trained over, the training Args (JSON) and provenance `meta`."""
+    its observation normaliser, what it observes and how often it decides (`net_description`),
+    the experts' speeds and the sha256 of each expert file it was trained over, the training Args
+    (JSON) and provenance `meta`."""
     write_blob(path, {
         "format": SELECTOR_FORMAT,
-        "net": json.dumps(net_description(json.loads(args_json)["q_hidden"])),
-        "speeds": [float(s) for s in speeds],
+        "net": json.dumps(net_description(args)),
+        "speeds": [float(s) for s in args.speeds],
         "trained_over": json.dumps([{"speed": float(f["speed"]), "sha256": f["sha256"]}
                                     for f in trained_over]),
-        "args": args_json,
+        "args": json.dumps(dataclasses.asdict(args)),
         "meta": json.dumps(meta),
         "q_params": serialization.to_state_dict(to_numpy(q_params)),
         "normalizer": serialization.to_state_dict(to_numpy(normalizer)),
@@ -693,8 +781,13 @@ def save_selector(path, args_json: str, speeds, q_params, normalizer: Normalizer
 
 
 def save_checkpoint(path, args: Args, ts: TrainState, trained_over: list[dict], meta: dict) -> None:
-    """checkpoint.msgpack at `path` (all a resume needs) and selector.msgpack beside it."""
+    """checkpoint.msgpack at `path` (all a resume needs), envstate.msgpack beside it (the robots,
+    for a resume that goes on bit for bit) and selector.msgpack."""
     args_json = json.dumps(dataclasses.asdict(args))
+    write_blob(Path(path).with_name("envstate.msgpack"), {
+        "format": CHECKPOINT_FORMAT + "/envstate", "iteration": int(ts.iteration),
+        "env_state": to_numpy(go1_env.compact_state(ts.env_state)),  # [M, N/M, ...] each
+        "ep_return": np.asarray(ts.ep_return)})
     payload = {
         "format": CHECKPOINT_FORMAT,
         "args": args_json,
@@ -706,14 +799,12 @@ def save_checkpoint(path, args: Args, ts: TrainState, trained_over: list[dict], 
         "opt_state": serialization.to_state_dict(to_numpy(ts.opt_state)),
         "normalizer": serialization.to_state_dict(to_numpy(ts.normalizer)),
         "key": np.asarray(ts.key),
-        "env_state": to_numpy(go1_env.compact_state(ts.env_state)),  # [M, N/M, ...] each
-        "ep_return": np.asarray(ts.ep_return),
     }
     if sum(x.nbytes for x in jax.tree.leaves(ts.replay)) <= REPLAY_SAVE_LIMIT:
         payload["replay"] = serialization.to_state_dict(to_numpy(ts.replay))
     write_blob(path, payload)
-    save_selector(Path(path).with_name("selector.msgpack"), args_json, args.speeds, ts.q_params,
-                  ts.normalizer, trained_over, meta)
+    save_selector(Path(path).with_name("selector.msgpack"), args, ts.q_params, ts.normalizer,
+                  trained_over, meta)
 
 
 @dataclass(frozen=True)
@@ -723,6 +814,8 @@ class Selector:
     params: dict  # online Q-network params
     normalizer: Normalizer
     q_hidden: tuple[int, ...]
+    look_ahead: np.ndarray  # [K, 2] its look-ahead scan's points (selector_obs), K = 0 without
+    decision_steps: int  # policy steps per decision
     speeds: tuple[float, ...]  # its experts' speeds: four, or the one expert of --experts single
     trained_over: list  # [{"speed", "sha256"}] of each expert's policy.msgpack
     env_config: dict  # the EnvConfig it trained with, as saved
@@ -740,11 +833,13 @@ def load_selector(path) -> Selector:
                 else f"of format {payload.get('format')!r}, expected {SELECTOR_FORMAT!r}")
         raise CheckpointError(f"{path} is not a selector file: it is {what}")
     net = json.loads(payload["net"])
-    if net["obs_size"] != OBS_SIZE or tuple(net["commands"]) != TIERS:
-        raise CheckpointError(f"{path} maps {net['obs_size']} observations to speeds "
-                              f"{net['commands']}; this code uses {OBS_SIZE} -> {list(TIERS)}")
+    look_ahead = np.asarray(net["look_ahead_points"], np.float32).reshape(-1, 2)
+    if net["obs_size"] != OBS_SIZE + len(look_ahead) or tuple(net["commands"]) != TIERS:
+        raise CheckpointError(f"{path} maps {net['obs_size']} observations ({len(look_ahead)} "
+                              f"look-ahead points) to speeds {net['commands']}; this code uses "
+                              f"{OBS_SIZE} + the look-ahead points -> {list(TIERS)}")
     q_hidden = tuple(net["q_hidden"])
-    widths = (OBS_SIZE, *q_hidden, len(TIERS))
+    widths = (net["obs_size"], *q_hidden, len(TIERS))
     params = payload["q_params"]
     shapes = [tuple(np.shape(params.get(f"Dense_{i}", {}).get("kernel")))
               for i in range(len(widths) - 1)]
@@ -755,7 +850,9 @@ def load_selector(path) -> Selector:
                     normalizer=Normalizer(mean=jnp.asarray(norm["mean"]),
                                           var=jnp.asarray(norm["var"]),
                                           count=jnp.asarray(norm["count"])),
-                    q_hidden=q_hidden, speeds=tuple(float(s) for s in payload["speeds"]),
+                    q_hidden=q_hidden, look_ahead=look_ahead,
+                    decision_steps=int(net["decision_steps"]),
+                    speeds=tuple(float(s) for s in payload["speeds"]),
                     trained_over=json.loads(payload["trained_over"]),
                     env_config=json.loads(payload["args"])["env"], meta=json.loads(payload["meta"]))
 
@@ -794,26 +891,33 @@ def read_checkpoint(path, args: Args, trained_over: list[dict]) -> dict:
     return payload
 
 
-def restore(payload: dict, init_ts: TrainState, args: Args, env_params) -> TrainState:
+def restore(payload: dict, envstate_path: Path, init_ts: TrainState, args: Args,
+            env_params) -> TrainState:
     """init_ts (a fresh init of the same run) with the checkpoint's state put in, each array
     placed as init_ts's is (so the iteration compiles, or loads from the cache, as it does for a
-    fresh run)."""
+    fresh run). The robots are envstate_path's when it holds this iteration's, else init_ts's:
+    every iteration ends every episode, so they only lose their reset draws."""
     ts = init_ts
     fs = serialization.from_state_dict
     put = lambda template, saved: jax.tree.map(jnp.asarray, fs(template, saved))  # noqa: E731
-    m = args.num_maps
-    compact = payload["env_state"]
-    states = [go1_env.expand_state(jax.tree.map(lambda x: x[k], env_params),
-                                   {f: np.asarray(v)[k] for f, v in compact.items()})
-              for k in range(m)]
     ts = ts.replace(q_params=put(ts.q_params, payload["q_params"]),
                     target_params=put(ts.target_params, payload["target_params"]),
                     opt_state=put(ts.opt_state, payload["opt_state"]),
                     normalizer=put(ts.normalizer, payload["normalizer"]),
-                    env_state=stack_params(states), ep_return=jnp.asarray(payload["ep_return"]),
                     key=jnp.asarray(payload["key"], ts.key.dtype),
                     iteration=jnp.asarray(payload["iteration"], jnp.int32),
                     updates=jnp.asarray(payload["updates"], jnp.int32))
+    blob = read_blob(envstate_path) if envstate_path.is_file() else {}
+    if (blob.get("iteration") == payload["iteration"]
+            and np.shape(blob["ep_return"]) == tuple(init_ts.ep_return.shape)):
+        compact = blob["env_state"]
+        states = [go1_env.expand_state(jax.tree.map(lambda x: x[k], env_params),
+                                       {f: np.asarray(v)[k] for f, v in compact.items()})
+                  for k in range(args.num_maps)]
+        ts = ts.replace(env_state=stack_params(states), ep_return=jnp.asarray(blob["ep_return"]))
+    else:
+        print(f"note: no envstate.msgpack of this iteration beside the checkpoint "
+              f"({envstate_path}); the robots start fresh episodes")
     if "replay" in payload:
         ts = ts.replace(replay=put(ts.replay, payload["replay"]))
     else:
@@ -1063,7 +1167,7 @@ def run_training(args: Args, stop: StopRequest) -> Path:
                 "date": utc_now()}
     before = json.loads(payload["meta"]) if payload else {"runs": [], "wall_time_s": 0.0,
                                                           "env_steps": 0}
-    steps_per_iter = args.num_envs * args.decisions_per_iteration * DECISION_STEPS
+    steps_per_iter = args.num_envs * args.decisions_per_iteration * args.decision_steps
     ts, env_steps, on_disk = None, before["env_steps"], None  # on_disk: iteration in out's files
     it = 0
 
@@ -1098,7 +1202,8 @@ def run_training(args: Args, stop: StopRequest) -> Path:
         ts = in_worker(stop, init, jax.random.PRNGKey(args.seed), env_params)
         rows = []
         if payload:
-            ts = restore(payload, ts, args, env_params)
+            ts = restore(payload, Path(args.resume).with_name("envstate.msgpack"), ts, args,
+                         env_params)
             if csv_path.is_file():  # rows a crash wrote after the checkpoint are dropped
                 with open(csv_path) as f:
                     rows = [r for r in csv.DictReader(f) if int(r["iteration"]) < int(ts.iteration)]
@@ -1211,9 +1316,15 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
                            "mixed layout")
         if args.env.auto_reset:
             raise EnvError("--env.auto-reset must stay off: the selector resets its robots itself")
-        if args.env.max_steps < DECISION_STEPS:
-            raise EnvError(f"--env.episode-length-s {args.env.episode_length_s} is shorter than "
-                           f"one decision ({DECISION_STEPS * args.env.ctrl_dt} s)")
+        if args.decision_steps % 2 or args.env.max_steps % args.decision_steps:
+            raise EnvError(f"--decision-steps {args.decision_steps} must be even (Eq. 4 takes the "
+                           f"window's halves) and divide the episode's {args.env.max_steps} "
+                           "policy steps")
+        if 0 < args.look_ahead_m < args.look_ahead_spacing_m:
+            raise EnvError(f"--look-ahead-m {args.look_ahead_m:g} is shorter than one "
+                           f"--look-ahead-spacing-m ({args.look_ahead_spacing_m:g})")
+        if args.look_ahead_m > 0 and not args.look_ahead_lines:
+            raise EnvError("--look-ahead-lines needs at least one line for a look-ahead scan")
         if args.export is not None:
             load_selector(args.export)  # refused here, in one line
         else:
@@ -1225,10 +1336,11 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
 
 
 def export_onnx(selector_path, export_dir) -> Path:
-    """--export: the selector of a selector.msgpack as selector.onnx (obs [n, 235] -> Q-values
-    [n, 4], its observation normaliser inside the graph) and selector.json: the command of each
-    Q-value, the experts that run them, the decision period and the sha256 of each expert file it
-    was trained over (export those with ppo_expert.py --export; deploy/run_onnx.py runs them)."""
+    """--export: the selector of a selector.msgpack as selector.onnx (obs [n, 235 + K] ->
+    Q-values [n, 4], its observation normaliser inside the graph) and selector.json: the command
+    of each Q-value, the experts that run them, the decision period, the look-ahead scan's K
+    points and the sha256 of each expert file it was trained over (export those with
+    ppo_expert.py --export; deploy/run_onnx.py runs them)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -1250,16 +1362,20 @@ def export_onnx(selector_path, export_dir) -> Path:
             nodes.append(helper.make_node("Elu", [out], [f"x{k + 1}"]))
     io = lambda name, size: helper.make_tensor_value_info(  # noqa: E731
         name, TensorProto.FLOAT, ["batch", size])
-    graph = helper.make_graph(nodes, "selector", [io("obs", OBS_SIZE)],
+    graph = helper.make_graph(nodes, "selector", [io("obs", OBS_SIZE + len(sel.look_ahead))],
                               [io("q_values", len(TIERS))], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     onnx.checker.check_model(model)
     sidecar = {
         "format": "dual-layer-go1/onnx-selector/1", "onnx": "selector.onnx", "input": "obs",
         "output": "q_values", "commands": list(TIERS), "experts": list(sel.speeds),
-        "decision_steps": DECISION_STEPS, "decision_dt": DECISION_STEPS * sel.env_config["ctrl_dt"],
+        "decision_steps": sel.decision_steps,
+        "decision_dt": sel.decision_steps * sel.env_config["ctrl_dt"],
         "observation": "the experts' observation (expert_<speed>.json) at the decision, before "
-                       "the chosen command is written into it",
+                       "the chosen command is written into it, then the look-ahead scan",
+        "look_ahead": {"points": sel.look_ahead.tolist(), "offset": 0.5, "clip": 1.0,
+                       "scale": go1_env.OBS_SCALES["height"], "formula": "scale * clip(trunk z - offset - ground height "
+                       "at each point (x ahead, y left, trunk yaw frame), +-clip), no noise"},
         "trained_over": sel.trained_over,
         "source": {"file": str(selector_path), "sha256": file_sha256(selector_path)},
         "meta": sel.meta,

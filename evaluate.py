@@ -115,6 +115,18 @@ class Args:
     """Selector over the four experts (method 6)."""
     selector_single: str = "assets/selectors/single/selector.msgpack"
     """Selector over the 2.5 m/s expert (method 5)."""
+    variants: tuple[str, ...] = ()
+    """More dual-layer rows, methods 7, 8, ...: the selectors <selector-dir>/<name>/selector.msgpack
+    over the four experts (ddqn_speed.SELECTOR_VARIANTS names those scripts/train_all.sh trains,
+    e.g. --variants look fast fall hard all)."""
+    selector_dir: str = "assets/selectors"
+    """Folder of the --variants selectors."""
+    ablation: bool = False
+    """Instead of Table 4: the selectors (method 6 and --variants) against the fixed commands
+    (methods 2-4) over --ablation-seeds noise seeds at the default and at full difficulty, into
+    <out>/ablation/ (ablation.md / .json, commands.png)."""
+    ablation_seeds: tuple[int, ...] = (0, 1, 2)
+    """Noise seeds of --ablation."""
     figures: bool = True
     """Write the figures: table4.png, Figure 5 (needs methods 4 and 6) and Figure 4."""
     figure4: bool = True
@@ -142,6 +154,7 @@ class Args:
 
     RANGES: ClassVar[dict] = dict(
         seeds=(min(terrain_lib.EVAL_SEEDS), 2**31 - 1), methods=(1, 6), episodes=(1, 7),
+        ablation_seeds=(0, 2**31 - 1),
         expert_episodes=(1, 65536), chunks=(1, 25), noise_level=(0.0, 10.0),
         noise_seed=(0, 2**31 - 1), difficulty=(0.0, 1.0), workers=(1, 1024))
 
@@ -169,24 +182,62 @@ def decisions_per_episode(cfg: EnvConfig) -> int:
 
 @dataclass(frozen=True)
 class Plan:
-    """Per-robot roles of one map's batch (numpy, static): len(methods) x episodes robots."""
+    """Per-robot roles of one map's batch (numpy, static): len(methods) x episodes robots.
+
+    The rollout runs in ticks of `tick` policy steps (the largest that every decision period in
+    the batch is a multiple of); a robot decides at every `every`-th tick."""
 
     method: np.ndarray  # [R] method number
     route: np.ndarray  # [R] tile row of the start
     fixed: np.ndarray  # [R] tier index of a constant command, -1 = from a selector
-    selector: np.ndarray  # [R] 0 none, 1 single (method 5), 2 four (method 6)
+    selector: np.ndarray  # [R] index into `selectors` of the robot's selector, -1 = none
     expert: np.ndarray  # [R] tier index of the expert, -1 = the chosen command's
+    every: np.ndarray  # [R] ticks per decision
+    selectors: tuple[str, ...] = ()  # the batch's selectors: "single", "four", variants' names
+    tick: int = ddqn_speed.DECISION_STEPS  # policy steps per tick
 
 
-def make_plan(methods, episodes) -> Plan:
+def method_selector(method: int, variants: Sequence[str] = ()) -> Optional[str]:
+    """The selector a method's robots follow: "single" (5), "four" (6), the variant of method
+    7, 8, ... (the order of --variants), None for a fixed command."""
+    if method >= 7:
+        return variants[method - 7]
+    return {5: "single", 6: "four"}.get(method)
+
+
+def make_plan(methods, episodes, variants: Sequence[str] = (),
+              decision_steps: Optional[dict] = None) -> Plan:
+    """The robots of `methods` (7, 8, ... = `variants`), `episodes` routes each; decision_steps:
+    {selector: policy steps per decision}, ddqn_speed.DECISION_STEPS for any not given."""
+    decision_steps = decision_steps or {}
     rows = [(m, r) for m in methods for r in range(episodes)]
     method = np.array([m for m, _ in rows])
+    names = tuple(dict.fromkeys(n for m in methods if (n := method_selector(m, variants))))
+    period = {n: decision_steps.get(n, ddqn_speed.DECISION_STEPS) for n in names}
+    tick = int(np.gcd.reduce([ddqn_speed.DECISION_STEPS, *period.values()]))
+    which = [method_selector(m, variants) for m in method]
     fixed = np.where(method <= 4, method - 1, -1)
-    selector = np.select([method == 5, method == 6], [1, 2], 0)
     expert = np.where(method <= 4, method - 1,
                       np.where(method == 5, TIERS.index(METHOD5_EXPERT), -1))
+    every = np.array([period.get(n, ddqn_speed.DECISION_STEPS) // tick for n in which])
     return Plan(method=method, route=np.array([r for _, r in rows]), fixed=fixed,
-                selector=selector, expert=expert)
+                selector=np.array([names.index(n) if n else -1 for n in which]), expert=expert,
+                every=every, selectors=names, tick=tick)
+
+
+@dataclass(frozen=True)
+class SelectorSpec:
+    """What the rollout needs of a selector beside its arrays: its widths, its look-ahead scan's
+    points (ddqn_speed.selector_obs) and its decision period."""
+
+    q_hidden: tuple[int, ...]
+    look_ahead: np.ndarray  # [K, 2]
+    decision_steps: int
+
+
+def selector_spec(sel: ddqn_speed.Selector) -> SelectorSpec:
+    return SelectorSpec(q_hidden=sel.q_hidden, look_ahead=sel.look_ahead,
+                        decision_steps=sel.decision_steps)
 
 
 @struct.dataclass
@@ -197,6 +248,8 @@ class Walk:
     alive: jax.Array  # still walking: no fall, no time limit, on the map
     fell: jax.Array
     by_type: jax.Array  # [maps, R, types]: metres walked along +x on each terrain type
+    choice: jax.Array  # [maps, R] tier index of the command of the last decision
+    ticks: jax.Array  # [] ticks so far
 
 
 def over_maps(fn, robot_axes, map_axes=None):
@@ -205,29 +258,31 @@ def over_maps(fn, robot_axes, map_axes=None):
                     map_axes if map_axes is not None else (0,) * len(robot_axes))
 
 
-def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
-                 chunk_decisions: int, noise_seed: int = 0,
+def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
+                 chunk_ticks: int, noise_seed: int = 0,
                  command_rule: Optional[Callable] = None,
                  engine: Optional[MujocoEngine] = None):
     """(start, chunk): start(params) -> Walk places the robots; chunk(params, experts, sels,
-    walk) -> (walk, trace) runs `chunk_decisions` decisions.
+    walk) -> (walk, trace) runs `chunk_ticks` ticks of plan.tick policy steps.
 
-    q_hidden: the widths of each selector in `sels` ("single", "four"). command_rule(params,
-    state) -> [maps, R] tier index, optional: where it is >= 0 it replaces the robot's command at
-    each decision (`scripts/rule_commands.py` drives robots by terrain type). engine: None = MJX,
-    the whole chunk one compiled function; a MujocoEngine = plain MuJoCo, a host loop over the
-    policy steps. Both run the same decisions (`decide`), actions (`act`) and bookkeeping
-    (`record`)."""
+    specs: {name: SelectorSpec} of each of plan.selectors, whose arrays come in `sels` ({name:
+    {"params", "normalizer"}}). command_rule(params, state) -> [maps, R] tier index, optional:
+    where it is >= 0 it replaces the robot's command at each decision
+    (`scripts/rule_commands.py` drives robots by terrain type). engine: None = MJX, the whole
+    chunk one compiled function; a MujocoEngine = plain MuJoCo, a host loop over the policy
+    steps. Both run the same decisions (`decide`), actions (`act`) and bookkeeping (`record`)."""
     speeds = jnp.asarray(TIERS)
-    fixed, sel, exp = (jnp.asarray(x) for x in (plan.fixed, plan.selector, plan.expert))
+    fixed, sel, exp, every = (jnp.asarray(x) for x in (plan.fixed, plan.selector, plan.expert,
+                                                       plan.every))
 
-    def choose(sels, obs):  # obs [R, 235] -> [R] tier index
+    def choose(sels, p, state):  # one map: p its EnvParams, state [R] -> [R] tier index
         choice = fixed
-        for which, code in (("single", 1), ("four", 2)):
-            if which in sels:
-                s = sels[which]
-                q = ddqn_speed.q_values(q_hidden[which], s["params"], s["normalizer"], obs)
-                choice = jnp.where(sel == code, jnp.argmax(q, axis=-1), choice)
+        for code, name in enumerate(plan.selectors):
+            spec, s = specs[name], sels[name]
+            obs = jax.vmap(partial(ddqn_speed.selector_obs, env, spec.look_ahead, p))(
+                state.obs, state.data.qpos)
+            q = ddqn_speed.q_values(spec.q_hidden, s["params"], s["normalizer"], obs)
+            choice = jnp.where(sel == code, jnp.argmax(q, axis=-1), choice)
         return choice
 
     def init(params):
@@ -246,13 +301,16 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
     set_command = over_maps(env.set_command, (0, 0), (0, 0))
 
     def decide(params, sels, walk: Walk) -> tuple[Walk, jax.Array]:
-        """A decision: each robot's command (fixed, the selector's or the rule's) is set, and the
-        expert that runs it until the next decision is returned, [maps, R] tier index."""
-        choice = jax.vmap(lambda o: choose(sels, o))(walk.state.obs)  # [M, R]
+        """A tick: the robots whose decision is due take their command (fixed, the selector's or
+        the rule's), the others keep theirs; returns the expert that runs each robot until the
+        next tick, [maps, R] tier index."""
+        choice = jax.vmap(partial(choose, sels))(params, walk.state)  # [M, R]
         if command_rule is not None:
             ruled = command_rule(params, walk.state)
             choice = jnp.where(ruled >= 0, ruled, choice)
-        walk = walk.replace(state=set_command(walk.state, speeds[choice]))
+        choice = jnp.where(walk.ticks % every == 0, choice, walk.choice)
+        walk = walk.replace(state=set_command(walk.state, speeds[choice]), choice=choice,
+                            ticks=walk.ticks + 1)
         return walk, jnp.where(exp >= 0, exp, choice)
 
     def act(experts, which, obs):  # [M, R, 235] -> [M, R, 12], each robot by its expert
@@ -270,23 +328,23 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
         alive = alive & ~(new.terminated | new.truncated)
         trace = {"qpos": new.data.qpos, "command": new.command[..., 0],
                  "speed": new.metrics["speed/forward"], "alive": alive, "fell": fell}
-        return Walk(state=new, alive=alive, fell=fell, by_type=by_type), trace
+        return walk.replace(state=new, alive=alive, fell=fell, by_type=by_type), trace
 
     if engine is None:
         step = over_maps(env.step, (None, 0, 0))
 
         @jax.jit
         def chunk(params, experts, sels, walk: Walk):
-            def decision(walk: Walk, _):
+            def tick(walk: Walk, _):
                 walk, which = decide(params, sels, walk)
 
                 def policy_step(walk: Walk, _):
                     new = step(params, walk.state, act(experts, which, walk.state.obs))
                     return record(params, walk, new)
 
-                return jax.lax.scan(policy_step, walk, None, length=ddqn_speed.DECISION_STEPS)
+                return jax.lax.scan(policy_step, walk, None, length=plan.tick)
 
-            walk, trace = jax.lax.scan(decision, walk, None, length=chunk_decisions)
+            walk, trace = jax.lax.scan(tick, walk, None, length=chunk_ticks)
             # [steps, M, R, ...]
             return walk, jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)
     else:
@@ -294,9 +352,9 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
 
         def chunk(params, experts, sels, walk: Walk):
             traces = []
-            for _ in range(chunk_decisions):
+            for _ in range(chunk_ticks):
                 walk, which = decide_jit(params, sels, walk)
-                for _ in range(ddqn_speed.DECISION_STEPS):
+                for _ in range(plan.tick):
                     new = engine.step(params, walk.state, act_jit(experts, which, walk.state.obs))
                     walk, trace = record_jit(params, walk, new)
                     traces.append(jax.device_get(trace))
@@ -306,7 +364,8 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, q_hidden: dict,
         state = init(params)
         m, r = state.obs.shape[0], plan.route.size
         return Walk(state=state, alive=jnp.ones((m, r), bool), fell=jnp.zeros((m, r), bool),
-                    by_type=jnp.zeros((m, r, len(TERRAIN_TYPES))))
+                    by_type=jnp.zeros((m, r, len(TERRAIN_TYPES))),
+                    choice=jnp.zeros((m, r), jnp.int32), ticks=jnp.zeros((), jnp.int32))
 
     return jax.jit(start), chunk
 
@@ -324,15 +383,15 @@ def eval_maps(cfg: EnvConfig, seeds) -> tuple[go1_env.Go1Env, go1_env.EnvParams,
     return env, stack_params([env.make_params(t) for t in terrains]), terrains
 
 
-def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hidden: dict,
+def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, specs: dict,
                 chunks: int, noise_seed: int = 0, command_rule: Optional[Callable] = None,
                 engine: Optional[MujocoEngine] = None) -> tuple[Walk, dict]:
     """All routes of `plan` for one episode, in `chunks` calls with progress between them, in MJX
     or (engine) plain MuJoCo. Returns the final Walk and the trace [T, maps, R, ...] on the host,
     with the spawn points' x as trace["start_x"] [maps, R]."""
-    decisions = decisions_per_episode(env.cfg)
-    start, chunk = make_rollout(env, plan, actor_hidden, q_hidden, decisions // chunks,
-                                noise_seed, command_rule, engine)
+    ticks = env.cfg.max_steps // plan.tick
+    start, chunk = make_rollout(env, plan, actor_hidden, specs, ticks // chunks, noise_seed,
+                                command_rule, engine)
     walk = start(params)
     start_x = np.asarray(walk.state.data.qpos[..., 0])
     traces = []
@@ -340,7 +399,7 @@ def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, q_hi
         t = time.time()
         walk, trace = chunk(params, experts, sels, walk)
         traces.append(jax.device_get(trace))
-        done = (c + 1) * (decisions // chunks) * ddqn_speed.DECISION_STEPS * env.cfg.ctrl_dt
+        done = (c + 1) * (ticks // chunks) * plan.tick * env.cfg.ctrl_dt
         print_progress(done, env.cfg.episode_length_s, time.time() - t, first=c == 0)
     trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
     return jax.device_get(walk), {**trace, "start_x": start_x}
@@ -564,9 +623,10 @@ def fall_list(falls: dict, seeds, routes) -> list[dict]:
     return out
 
 
-def summarise(plan: Plan, dist, fell, by_type, command, alive, falls: dict, entered, seeds) -> dict:
+def summarise(plan: Plan, dist, fell, by_type, command, alive, falls: dict, entered, seeds,
+              descriptions: dict) -> dict:
     """Per-method statistics; dist etc. are [maps, R] and command, alive [T, maps, R];
-    falls = fall_tiles(...), entered = tiles_entered(...)."""
+    falls = fall_tiles(...), entered = tiles_entered(...); descriptions {method: text}."""
     out = {}
     mean_cmd, share = command_use(command, alive)
     # off the tile grid: the flat border
@@ -580,7 +640,7 @@ def summarise(plan: Plan, dist, fell, by_type, command, alive, falls: dict, ente
             types[name] = {"distance_per_route": float(by_type[:, cols, k].mean()),
                            "falls": int((fell[:, cols] & (fall_type[:, cols] == k)).sum())}
         out[m] = {
-            "method": m, "description": METHODS[m], "paper_m": PAPER_TABLE4[m],
+            "method": m, "description": descriptions[m], "paper_m": PAPER_TABLE4.get(m),
             "mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
             "std_over_routes_m": float(routes.std()), "routes": int(routes.size),
             "falls": int(fell[:, cols].sum()), "per_map_m": per_map.tolist(), "per_type": types,
@@ -621,12 +681,19 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
              "", *md_head("Method", "Control method", "Paper (m)", "Ours (m)", "Ours - paper (m)",
                           "Falls", "Mean command (m/s)")]
     for m, r in results.items():
-        lines.append(f"| {m} | {r['description']} | {r['paper_m']:.1f} | {r['mean_m']:.1f} +- "
-                     f"{r['std_over_maps_m']:.1f} | {r['mean_m'] - r['paper_m']:+.1f} | "
+        paper = (("-", "-") if r["paper_m"] is None else
+                 (f"{r['paper_m']:.1f}", f"{r['mean_m'] - r['paper_m']:+.1f}"))
+        lines.append(f"| {m} | {r['description']} | {paper[0]} | {r['mean_m']:.1f} +- "
+                     f"{r['std_over_maps_m']:.1f} | {paper[1]} | "
                      f"{r['falls']} / {r['routes']} | {r['mean_command_mps']:.2f} |")
     best = max(results.values(), key=lambda r: r["mean_m"])
     lines += ["", f"Best: method {best['method']} ({best['mean_m']:.1f} m). Checkpoints: " +
               ", ".join(f"{k} {v[:12]}" for k, v in meta["checkpoints"].items())]
+    variants = {m: meta["variants"][m - 7] for m in results if m >= 7}
+    if variants:
+        lines += ["", "Selectors of the methods beyond the paper's, trained by: " + "; ".join(
+            f"{m} '{name}': `{meta['selectors_trained_by'][name]}`"
+            for m, name in variants.items())]
     other = [k for k, same in meta["selector_trained_over_these_experts"].items() if not same]
     if other:
         lines += ["", "Note: the " + " and ".join(f"'{k}'" for k in other) + " selector(s) were "
@@ -690,7 +757,8 @@ def plot_table(results: dict, path: Path, engine: dict) -> None:
     ms = list(results)
     x = np.arange(len(ms))
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
-    ax.bar(x - 0.2, [PAPER_TABLE4[m] for m in ms], 0.4, color="0.7", label="paper (Isaac Gym)")
+    ax.bar(x - 0.2, [PAPER_TABLE4.get(m, np.nan) for m in ms], 0.4, color="0.7",
+           label="paper (Isaac Gym)")
     ax.bar(x + 0.2, [results[m]["mean_m"] for m in ms], 0.4,
            yerr=[results[m]["std_over_maps_m"] for m in ms], color="tab:blue", capsize=3,
            label=f"ours ({'MJX' if engine['engine'] == 'mjx' else 'plain MuJoCo'})")
@@ -881,6 +949,21 @@ def contrast_route(plan: Plan, x, command, alive, fell) -> Optional[tuple[int, i
     return int(k), int(plan.route[r4][r])
 
 
+def draw_tiles(ax, terrain: terrain_lib.Terrain, route: int, x0: float, far: float,
+               label_y: float) -> None:
+    """Shade the tiles along `route` (a row of the grid) from distance 0 to `far` (m past the
+    start x0), coloured by terrain type, each labelled with its type and Table 2 row at label_y."""
+    size = terrain.tile_size
+    for col in range(terrain.tile_types.shape[0]):
+        lo, hi = max(col * size - x0, 0.0), min((col + 1) * size - x0, far)
+        if lo >= hi:
+            continue
+        kind, row = terrain.tile_types[col, route], terrain.tile_tiers[col, route]
+        ax.axvspan(lo, hi, color=f"C{kind}", alpha=0.12, lw=0)
+        ax.text((lo + hi) / 2, label_y, f"{TERRAIN_TYPES[kind]}, {TIERS[row]} m/s row",
+                ha="center", va="bottom", fontsize=8)
+
+
 def first_at(x: np.ndarray, target: float) -> int:
     """First step at which x [T] reaches target, or the last step if it never does."""
     hit = np.flatnonzero(x >= target)
@@ -963,15 +1046,7 @@ def figure5(plan: Plan, trace: dict, fell, terrains, seeds, dt: float, path: Pat
                               ha="right", va="center", fontsize=10)
     ax = fig.add_subplot(grid[-1, :])
     far = max(xs[4][end[4]], xs[6][end[6]]) + 0.5
-    size = terrain.tile_size
-    for col in range(terrain.tile_types.shape[0]):  # the tiles along the route, by type and row
-        lo, hi = max(col * size - x0, 0.0), min((col + 1) * size - x0, far)
-        if lo >= hi:
-            continue
-        kind, row = terrain.tile_types[col, route], terrain.tile_tiers[col, route]
-        ax.axvspan(lo, hi, color=f"C{kind}", alpha=0.12, lw=0)
-        ax.text((lo + hi) / 2, 4.1, f"{TERRAIN_TYPES[kind]}, {TIERS[row]} m/s row", ha="center",
-                va="bottom", fontsize=8)
+    draw_tiles(ax, terrain, route, x0, far, 4.1)
     for m, color, label in ((4, "tab:red", "B: fixed 3.5 m/s"), (6, "tab:blue", "A: dual layer")):
         n = end[m] + 1
         speed = trace["speed"][:n, k, robot[m]]
@@ -995,6 +1070,213 @@ def figure5(plan: Plan, trace: dict, fell, terrains, seeds, dt: float, path: Pat
     if not have_frames:
         caption += " (no offscreen OpenGL: frames left out; setup.sh installs OSMesa)"
     return caption
+
+
+# ----------------------------------------------------------------------------------------------
+# The selector ablation
+# ----------------------------------------------------------------------------------------------
+
+ABLATION_FIXED = (2, 3, 4)
+"""The fixed commands the selectors are measured against (1.5 / 2.5 / 3.5 m/s)."""
+ABLATION_DIFFICULTIES = {"default": (0.0, 1.0), "full": (1.0, 1.0)}
+"""The two settings of --difficulty the ablation runs: the paper's test tiles and every tile at
+its Table 2 row's full heights."""
+ABLATION_TARGETS = {"default": {"lead_m": 2.0, "se_m": 0.5}, "full": {"lead_m": 3.0,
+                                                                       "fall_ratio": 0.5}}
+"""What a selector is asked to reach over the fixed 3.5 m/s command: at the default difficulty a
+lead of 2 m with a standard error under 0.5 m, at full difficulty a lead of 3 m with at most half
+its falls."""
+
+
+def paired_lead(dist, base) -> tuple[float, float, int]:
+    """Mean and standard error of the lead of `dist` over `base`, [seeds, maps, routes] each,
+    over (map, seed) pairs (each pair's mean over its routes), and the number of pairs."""
+    d = (np.asarray(dist) - np.asarray(base)).mean(axis=-1).ravel()
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+    return float(d.mean()), se, int(d.size)
+
+
+def command_by_type(plan: Plan, methods, terrains, xy, command, alive) -> dict:
+    """{method: [types, tiers] walking steps}: how long each method's robots were commanded each
+    speed on each terrain type (the tile under the trunk; off the grid: flat). xy [T, maps, R,
+    2], command and alive [T, maps, R] after each step, as in route_distance."""
+    walking = np.concatenate([np.ones_like(alive[:1]), alive[:-1]], axis=0)
+    tier = np.argmin(np.abs(command[..., None] - np.asarray(TIERS)), axis=-1)  # [T, maps, R]
+    out = {m: np.zeros((len(TERRAIN_TYPES), len(TIERS)), np.int64) for m in methods}
+    for k, t in enumerate(terrains):
+        i, j, inside = terrain_lib.tile_of(xy[:, k], t.tile_size, t.tile_types.shape, np)
+        kind = np.where(inside, t.tile_types[np.clip(i, 0, t.tile_types.shape[0] - 1),
+                                             np.clip(j, 0, t.tile_types.shape[1] - 1)],
+                        terrain_lib.FLAT)  # [T, R]
+        for m in methods:
+            cols = plan.method == m
+            on = walking[:, k][:, cols]
+            np.add.at(out[m], (kind[:, cols][on], tier[:, k][:, cols][on]), 1)
+    return out
+
+
+def command_table(counts: np.ndarray) -> list[str]:
+    """Markdown rows of command_by_type's counts of one method: per terrain type the share of
+    walking time at each commanded speed and the mean command."""
+    rows = []
+    for k, name in enumerate(TERRAIN_TYPES):
+        total = counts[k].sum()
+        if total:
+            share = counts[k] / total
+            rows.append(f"| {name if name != 'flat' else 'flat border'} | " + " | ".join(
+                f"{v:.0%}" for v in share) + f" | {np.dot(share, TIERS):.2f} |")
+    return rows
+
+
+def plot_commands(routes: dict, terrain: terrain_lib.Terrain, route: int, seed: int,
+                  path: Path) -> None:
+    """commands.png: the commanded speed along one route under each selector in `routes`
+    ({label: {"x", "command", "end", "fell"}}), over its tiles coloured by type."""
+    plt = pyplot()
+    fig, axes = plt.subplots(len(routes), 1, figsize=(11, 2.6 * len(routes) + 0.6), dpi=110,
+                             sharex=True, squeeze=False)
+    far = max(r["x"][r["end"]] for r in routes.values()) + 0.5
+    x0 = float(routes[next(iter(routes))]["x0"])
+    for ax, (label, r) in zip(axes[:, 0], routes.items()):
+        draw_tiles(ax, terrain, route, x0, far, 3.9)
+        n = r["end"] + 1
+        ax.step(r["x"][:n], r["command"][:n], where="post", color="k", lw=1.4)
+        if r["fell"]:
+            ax.plot(r["x"][r["end"]], r["command"][r["end"]], "x", color="tab:red", ms=10, mew=2,
+                    label="fall")
+            ax.legend(fontsize=8, loc="lower right")
+        ax.set(ylim=(0, 4.5), yticks=TIERS, ylabel="command (m/s)")
+        ax.set_title(f"{label}: {r['x'][r['end']]:.1f} m" + (", fell" if r["fell"] else ""),
+                     fontsize=10, loc="left")
+        ax.grid(axis="y", alpha=0.3)
+    axes[-1, 0].set(xlim=(0, far), xlabel="distance walked along the route (m)")
+    fig.suptitle(f"Commanded speed along map {seed}'s route {route}, every tile at full "
+                 "difficulty; shading: the tile's terrain type", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def ablation(args: Args) -> dict:
+    """The selectors (method 6 and the --variants) against the fixed commands over
+    --ablation-seeds at the default and at full difficulty: <out>/ablation/ablation.md, .json
+    and commands.png. Returns the json's content."""
+    out = out_dir(args) / "ablation"
+    t0 = time.time()
+    selectors = (6,) + tuple(range(7, 7 + len(args.variants)))
+    methods = ABLATION_FIXED + selectors
+    pol = load_policies(args, methods)
+    label = {m: "the paper's" if m == 6 else f"'{args.variants[m - 7]}'" for m in selectors}
+    found, physics, threads, shown = {}, None, None, None
+    for setting, difficulty in ABLATION_DIFFICULTIES.items():
+        dist = {m: [] for m in methods}
+        falls = {m: [] for m in methods}
+        commands = {m: np.zeros((len(TERRAIN_TYPES), len(TIERS)), np.int64) for m in selectors}
+        for seed in args.ablation_seeds:
+            print(f"ablation, {setting} difficulty: ", end="")
+            run = run_methods(args, pol, methods, seed, difficulty)
+            plan, trace, fell = run["plan"], run["trace"], run["walk"].fell
+            physics, threads = run["physics"], run["threads"]
+            for m in methods:
+                cols = plan.method == m
+                dist[m].append(run["dist"][:, cols])
+                falls[m].append(int(fell[:, cols].sum()))
+            counts = command_by_type(plan, selectors, run["terrains"], trace["qpos"][..., :2],
+                                     trace["command"], trace["alive"])
+            for m in selectors:
+                commands[m] += counts[m]
+            if setting == "full" and shown is None:  # the plot's routes: the first seed's
+                x = trace["qpos"][..., 0] - trace["start_x"]
+                shown = {"plan": plan, "x": x, "command": trace["command"],
+                         "end": last_step(trace["alive"]), "fell": fell, "start_x":
+                         trace["start_x"], "terrains": run["terrains"], "dist": run["dist"]}
+        rows = {}
+        for m in methods:
+            d = np.stack(dist[m])  # [seeds, maps, routes]
+            row = {"method": m, "description": method_description(m, args.variants),
+                   "mean_m": float(d.mean()), "falls_per_seed": float(np.mean(falls[m])),
+                   "falls": falls[m]}
+            if m in selectors:
+                lead, se, pairs = paired_lead(d, np.stack(dist[4]))
+                ratio = np.mean(falls[m]) / max(np.mean(falls[4]), 1e-9)
+                t = ABLATION_TARGETS[setting]
+                met = lead >= t["lead_m"] and (se < t["se_m"] if "se_m" in t
+                                               else ratio <= t["fall_ratio"])
+                row.update(lead_m=lead, lead_se_m=se, pairs=pairs, fall_ratio=float(ratio),
+                           target_met=bool(met),
+                           command_by_type={TERRAIN_TYPES[k]: commands[m][k].tolist()
+                                            for k in range(len(TERRAIN_TYPES))})
+            rows[m] = row
+        found[setting] = {"difficulty": list(difficulty), "methods": rows}
+
+    best = max(selectors, key=lambda m: found["full"]["methods"][m]["lead_m"])
+    meta = run_meta(args, pol, methods, physics, threads, t0)
+    meta.update(noise_seeds=list(args.ablation_seeds), best_selector=best)
+    out.mkdir(parents=True, exist_ok=True)
+    text = ablation_text(found, meta, label, best)
+    (out / "ablation.md").write_text(text)
+    (out / "ablation.json").write_text(json.dumps({"meta": meta, "settings": found}, indent=1))
+    if args.figures:
+        plan = shown["plan"]
+        r6, rb = (np.flatnonzero(plan.method == m) for m in (6, best))
+        gap = np.abs(shown["dist"][:, rb] - shown["dist"][:, r6])  # [maps, routes]
+        k, r = np.unravel_index(np.argmax(gap), gap.shape)
+        routes = {}
+        for m in dict.fromkeys((6, best)):
+            robot = int(np.flatnonzero((plan.method == m) & (plan.route == plan.route[r6][r]))[0])
+            routes[f"{label[m]} selector"] = {
+                "x": shown["x"][:, k, robot], "command": shown["command"][:, k, robot],
+                "end": int(shown["end"][k, robot]), "fell": bool(shown["fell"][k, robot]),
+                "x0": shown["start_x"][k, robot]}
+        plot_commands(routes, shown["terrains"][k], int(plan.route[r6][r]), args.seeds[k],
+                      out / "commands.png")
+    print()
+    print(text)
+    print(f"wrote {out}/ in {time.time() - t0:.0f} s")
+    return {"meta": meta, "settings": found}
+
+
+def ablation_text(found: dict, meta: dict, label: dict, best: int) -> str:
+    seeds = meta["noise_seeds"]
+    lines = [f"Selector ablation: distance walked forward in 10 s on {meta['maps']} evaluation "
+             f"maps x {meta['routes_per_map']} routes, observation noise {meta['noise_level']:g} "
+             f"x training noise, noise seeds {', '.join(map(str, seeds))}. Lead: over the fixed "
+             "3.5 m/s command (method 4), mean +- standard error over the "
+             f"{meta['maps'] * len(seeds)} (map, seed) pairs. Physics: "
+             + physics_text(meta["engine"]) + "."]
+    for setting, res in found.items():
+        t = ABLATION_TARGETS[setting]
+        want = (f"lead >= {t['lead_m']:g} m, SE < {t['se_m']:g} m" if "se_m" in t
+                else f"lead >= {t['lead_m']:g} m, falls <= {t['fall_ratio']:g} x method 4's")
+        lines += ["", f"**{setting.capitalize()} difficulty**" + difficulty_text(res["difficulty"])
+                  + ".", "", *md_head("Method", "Control", "Distance (m)", "Lead (m)",
+                                      "Falls per seed", f"Target ({want})")]
+        for m, r in res["methods"].items():
+            if "lead_m" in r:
+                lead = f"{r['lead_m']:+.2f} +- {r['lead_se_m']:.2f}"
+                target = "yes" if r["target_met"] else "no"
+                control = f"{label[m]} selector"
+            else:
+                lead, target, control = "-", "-", f"fixed {TIERS[m - 1]} m/s"
+            lines.append(f"| {m} | {control} | {r['mean_m']:.1f} | {lead} | "
+                         f"{r['falls_per_seed']:.1f} / {meta['maps'] * meta['routes_per_map']} | "
+                         f"{target} |")
+    lines += ["", f"Best at full difficulty: {label[best]}.", "",
+              "Commanded speed per terrain type at full difficulty: share of walking time at "
+              "each command, over all seeds (the tile under the trunk; commands.png shows one "
+              "route)."]
+    for m, r in found["full"]["methods"].items():
+        if "command_by_type" in r:
+            counts = np.array([r["command_by_type"][name] for name in TERRAIN_TYPES])
+            lines += ["", f"{label[m]} selector:", "",
+                      *md_head("Terrain type", *(f"{s} m/s" for s in TIERS),
+                               "Mean command (m/s)"), *command_table(counts)]
+    trained = {n: c for n, c in meta["selectors_trained_by"].items()}
+    lines += ["", "Selectors trained by: " + "; ".join(f"'{n}': `{c}`" for n, c in
+                                                       trained.items()) + ".",
+              f"Command: `{meta['command']}`; commit {meta['commit']}; {meta['device']}; "
+              f"{meta['date']}; {meta['wall_time_s']:.0f} s."]
+    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1332,64 +1614,125 @@ def checked_selector(path, speeds: tuple[float, ...], command: str):
     return sel
 
 
-def evaluate(args: Args) -> dict:
-    """Table 4 (and its breakdown and figures) into out_dir(args); returns the per-method
-    results."""
-    out = out_dir(args)
-    t0 = time.time()
-    experts, actor_hidden, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    checkpoints = {f"expert {f['speed']}": f["sha256"] for f in files}
-    sels, q_hidden, same_experts = {}, {}, {}
-    for method, kind, path, speeds, make in (
-            (5, "single", args.selector_single, (METHOD5_EXPERT,),
-             f"python ddqn_speed.py --experts single --expert-speed {METHOD5_EXPERT}"),
-            (6, "four", args.selector_four, TIERS, "python ddqn_speed.py")):
-        if method in args.methods:
-            s = checked_selector(path, speeds, f"{make} --out-dir {Path(path).parent}")
-            sels[kind] = {"params": s.params, "normalizer": s.normalizer}
-            q_hidden[kind] = s.q_hidden
-            checkpoints[f"selector {kind}"] = file_sha256(path)
-            same_experts[kind] = ddqn_speed.same_experts(s.trained_over, files)
-    for kind, same in same_experts.items():
-        if not same:
-            print(f"note: the '{kind}' selector was trained over other expert files than those in "
-                  f"{args.expert_dir} (sha256 differ); it drives these experts as they are")
+def selector_source(args: Args, name: str) -> tuple[str, tuple[float, ...], str]:
+    """(path, the experts it drives, the command that trains it) of selector `name`."""
+    if name == "single":
+        return (args.selector_single, (METHOD5_EXPERT,),
+                f"python ddqn_speed.py --experts single --expert-speed {METHOD5_EXPERT}")
+    if name == "four":
+        return args.selector_four, TIERS, "python ddqn_speed.py"
+    flags = ddqn_speed.SELECTOR_VARIANTS.get(name)
+    make = "python ddqn_speed.py " + (shlex.join(flags) if flags else "<its flags>")
+    return str(Path(args.selector_dir, name, "selector.msgpack")), TIERS, make
 
-    cfg = eval_env_config(args.noise_level, args.difficulty)
+
+def all_methods(args: Args) -> tuple[int, ...]:
+    """--methods, then 7, 8, ... for the --variants."""
+    return tuple(args.methods) + tuple(range(7, 7 + len(args.variants)))
+
+
+def method_description(method: int, variants: Sequence[str]) -> str:
+    return METHODS[method] if method <= 6 else f"dual layer, selector '{variants[method - 7]}'"
+
+
+@dataclass
+class Policies:
+    """The experts and the selectors of a run, loaded and checked."""
+
+    experts: ddqn_speed.Experts
+    actor_hidden: tuple[int, ...]
+    sels: dict  # {name: {"params", "normalizer"}}
+    specs: dict  # {name: SelectorSpec}
+    checkpoints: dict  # {"expert 0.5" | "selector four" ...: sha256}
+    same_experts: dict  # {selector: trained over these very expert files}
+    trained_by: dict  # {selector: the command of its first training run}
+
+
+def load_policies(args: Args, methods: Sequence[int]) -> Policies:
+    """The four experts and the selectors `methods` need (one-line errors for missing or wrong
+    files)."""
+    experts, actor_hidden, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
+    pol = Policies(experts=experts, actor_hidden=actor_hidden, sels={}, specs={},
+                   checkpoints={f"expert {f['speed']}": f["sha256"] for f in files},
+                   same_experts={}, trained_by={})
+    for name in dict.fromkeys(n for m in methods if (n := method_selector(m, args.variants))):
+        path, speeds, make = selector_source(args, name)
+        s = checked_selector(path, speeds, f"{make} --out-dir {Path(path).parent}")
+        pol.sels[name] = {"params": s.params, "normalizer": s.normalizer}
+        pol.specs[name] = selector_spec(s)
+        pol.checkpoints[f"selector {name}"] = file_sha256(path)
+        pol.same_experts[name] = ddqn_speed.same_experts(s.trained_over, files)
+        pol.trained_by[name] = s.meta["runs"][0]["command"] if s.meta.get("runs") else "unknown"
+    for name, same in pol.same_experts.items():
+        if not same:
+            print(f"note: the '{name}' selector was trained over other expert files than those in "
+                  f"{args.expert_dir} (sha256 differ); it drives these experts as they are")
+    return pol
+
+
+def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seed: int,
+                difficulty) -> dict:
+    """One episode of every route of `methods` on the evaluation maps, summarised: {"results"
+    (per method, `summarise`), "plan", "walk", "trace", "terrains", "cfg", "physics",
+    "threads"}."""
+    cfg = eval_env_config(args.noise_level, difficulty)
     env, params, terrains = eval_maps(cfg, args.seeds)
-    plan = make_plan(args.methods, args.episodes)
+    plan = make_plan(methods, args.episodes, args.variants,
+                     {n: spec.decision_steps for n, spec in pol.specs.items()})
     engine = (MujocoEngine(env, terrains, plan.route.size, args.workers)
               if args.engine == "mujoco" else None)
     physics = engine_info(args.engine, env.mj_model)
-    print(f"Table 4: methods {list(args.methods)} x {len(args.seeds)} maps x {args.episodes} routes"
-          f" = {plan.route.size * len(args.seeds)} robots, {jax.devices()[0].platform}; "
-          + physics_text(physics)
+    print(f"methods {list(methods)} x {len(args.seeds)} maps x {args.episodes} routes"
+          f" = {plan.route.size * len(args.seeds)} robots, noise seed {noise_seed}"
+          f"{difficulty_text(difficulty)}, {jax.devices()[0].platform}; " + physics_text(physics)
           + (f", {len(engine.chunks)} threads" if engine is not None else ""), flush=True)
-    walk, trace = run_rollout(env, plan, params, experts, actor_hidden, sels, q_hidden,
-                              args.chunks, args.noise_seed, engine=engine)
+    walk, trace = run_rollout(env, plan, params, pol.experts, pol.actor_hidden, pol.sels,
+                              pol.specs, args.chunks, noise_seed, engine=engine)
     fell = walk.fell
     dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     xy, walking = trace["qpos"][..., :2], trace["alive"]
     results = summarise(plan, dist, fell, walk.by_type, trace["command"], walking,
                         fall_tiles(terrains, xy, walking, fell, cfg.ctrl_dt),
-                        tiles_entered(terrains, xy, walking), args.seeds)
+                        tiles_entered(terrains, xy, walking), args.seeds,
+                        {m: method_description(m, args.variants) for m in methods})
+    return {"results": results, "plan": plan, "walk": walk, "trace": trace, "dist": dist,
+            "terrains": terrains, "cfg": cfg, "physics": physics,
+            "threads": len(engine.chunks) if engine is not None else None}
+
+
+def run_meta(args: Args, pol: Policies, methods, physics: dict, threads, t0: float) -> dict:
     meta = {"seeds": list(args.seeds), "maps": len(args.seeds), "routes_per_map": args.episodes,
-            "methods": list(args.methods), "noise_level": args.noise_level,
-            "difficulty": list(args.difficulty), "engine": physics,
-            "device": jax.devices()[0].device_kind,
-            "checkpoints": checkpoints, "selector_trained_over_these_experts": same_experts,
-            "command": command_line(args),
+            "methods": list(methods), "variants": list(args.variants),
+            "noise_level": args.noise_level, "engine": physics,
+            "device": jax.devices()[0].device_kind, "checkpoints": pol.checkpoints,
+            "selector_trained_over_these_experts": pol.same_experts,
+            "selectors_trained_by": pol.trained_by, "command": command_line(args),
             "commit": git_commit(), "date": datetime.date.today().isoformat(),
             "wall_time_s": round(time.time() - t0, 1)}
-    if engine is not None:  # the wall time's threads
-        meta["threads"] = len(engine.chunks)
+    if threads is not None:  # the wall time's threads
+        meta["threads"] = threads
+    return meta
+
+
+def evaluate(args: Args) -> dict:
+    """Table 4 (and its breakdown and figures) into out_dir(args); returns the per-method
+    results."""
+    out = out_dir(args)
+    t0 = time.time()
+    methods = all_methods(args)
+    pol = load_policies(args, methods)
+    print("Table 4: ", end="")
+    run = run_methods(args, pol, methods, args.noise_seed, args.difficulty)
+    results, plan, trace, fell = run["results"], run["plan"], run["trace"], run["walk"].fell
+    meta = run_meta(args, pol, methods, run["physics"], run["threads"], t0)
+    meta.update(noise_seed=args.noise_seed, difficulty=list(args.difficulty))
     out.mkdir(parents=True, exist_ok=True)
     text = write_table(results, out, meta)
     print()
     print(text)
     if args.figures:
-        plot_table(results, out / "table4.png", physics)
-        caption = figure5(plan, trace, fell, terrains, args.seeds, cfg.ctrl_dt,
+        plot_table(results, out / "table4.png", run["physics"])
+        caption = figure5(plan, trace, fell, run["terrains"], args.seeds, run["cfg"].ctrl_dt,
                           out / "figure5.png")
         print(f"figure 5: {caption}")
     if args.figures and args.figure4:
@@ -1414,8 +1757,17 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     try:
         args = terrain_lib.parse_cli(Args, argv)
         go1_env.check_ranges(args)
-        if not args.seeds or not args.methods:
-            raise EnvError("--seeds and --methods each need at least one value")
+        if not args.seeds or not (args.methods or args.variants):
+            raise EnvError("--seeds and --methods (or --variants) each need at least one value")
+        for name in args.variants:
+            if name in ("four", "single") or not name.replace("_", "").replace("-", "").isalnum():
+                raise EnvError(f"--variants {name!r}: a folder name of --selector-dir other than "
+                               "'four' and 'single' (methods 6 and 5), e.g. "
+                               + " ".join(ddqn_speed.SELECTOR_VARIANTS))
+        if len(set(args.variants)) < len(args.variants):
+            raise EnvError(f"--variants {' '.join(args.variants)}: each name once")
+        if args.ablation and not args.ablation_seeds:
+            raise EnvError("--ablation-seeds needs at least one seed")
         decisions = decisions_per_episode(eval_env_config())
         if decisions % args.chunks:
             raise EnvError(f"--chunks {args.chunks} must divide the {decisions} decisions")
@@ -1435,6 +1787,8 @@ def main(args: Args) -> None:
                 raise ddqn_speed.CheckpointError(f"missing expert {args.expert}")
             print_expert_report(expert_report(args.expert, args.expert_episodes, args.engine,
                                               args.workers), args.expert_episodes)
+        elif args.ablation:
+            ablation(args)
         else:
             evaluate(args)
     except CHECKPOINT_ERRORS as e:

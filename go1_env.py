@@ -56,6 +56,8 @@ from terrain import TerrainConfig
 
 ASSET = Path(__file__).resolve().parent / "assets" / "go1.xml"
 OBS_SIZE = 235
+OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "dof_vel": 0.05, "height": 5.0}
+"""legged_gym's observation scales (the noise scales in Go1Env.noise_vec are multiplied by them)."""
 NUM_ACTIONS = 12
 LEGS = ("FR", "FL", "RR", "RL")
 
@@ -562,7 +564,7 @@ class Go1Env:
             np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05), np.zeros(3),
             np.full(12, 0.01), np.full(12, 1.5 * 0.05), np.zeros(12), np.full(187, 0.1 * 5.0),
         ]).astype(np.float32)
-        self.obs_scales = dict(lin_vel=2.0, ang_vel=0.25, dof_vel=0.05, height=5.0)
+        self.obs_scales = OBS_SCALES
         self.command_scale = np.array([2.0, 2.0, 0.25], dtype=np.float32)
 
     # -- dynamics -----------------------------------------------------------------------------
@@ -658,11 +660,12 @@ class Go1Env:
         i, j, inside = terrain_lib.tile_of(xy, self.cfg.terrain.tile_size, self.tiles_shape)
         return jnp.where(inside, params.tile_types[i, j], terrain_lib.FLAT)
 
-    def height_scan(self, params: EnvParams, qpos: jax.Array) -> jax.Array:
-        """legged_gym's scan: clip(base_z - 0.5 - h, -1, 1) at 187 yaw-aligned points, [187]."""
+    def height_scan(self, params: EnvParams, qpos: jax.Array, points=SCAN_POINTS) -> jax.Array:
+        """legged_gym's scan: clip(base_z - 0.5 - h, -1, 1) at yaw-aligned points [P, 2] of the
+        trunk's frame (default: the experts' 187), [P]."""
         yaw = yaw_of(qpos[3:7])
         c, s = jnp.cos(yaw), jnp.sin(yaw)
-        pts = jnp.asarray(SCAN_POINTS, jnp.float32)
+        pts = jnp.asarray(points, jnp.float32)
         world = qpos[:2] + jnp.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], -1)
         h = self.terrain_height(params, world)
         return jnp.clip(qpos[2] - 0.5 - h, -1.0, 1.0)

@@ -4,11 +4,12 @@
     python play.py --viewer                # interactive: Up/Down change the speed, Home: selector
 
 --video rolls each evaluation route out in MJX the way evaluate.py does (the paper's Table 4
-setting: an unseen 7x7 mixed map, the start on the grid's first column facing +x, a decision every
-0.4 s) for two robots at once: the dual layer (the selector picks the speed command and its expert,
-the paper's method 6) and a fixed command with its own expert (3.5 m/s, method 4). Both are then
-rendered offscreen in plain MuJoCo, a camera following each trunk, with the commanded and actual
-speed and the running expert drawn on every frame, and encoded with imageio-ffmpeg.
+setting: an unseen 7x7 mixed map, the start on the grid's first column facing +x) for two robots
+at once: the dual layer (the selector picks the speed command and its expert, the paper's method
+6, once per its decision period: 0.4 s for the shipped selectors) and a fixed command with its
+own expert (3.5 m/s, method 4). Both are then rendered offscreen in plain MuJoCo, a camera
+following each trunk, with the commanded and actual speed and the running expert drawn on every
+frame, and encoded with imageio-ffmpeg.
 
 --viewer steps one robot in MJX on a route and shows it in MuJoCo's passive viewer; the arrow keys
 fix its speed command (and so its expert), Home hands the command back to the selector.
@@ -162,19 +163,25 @@ def load_policies(args: Args):
     return experts, actor_hidden, selector
 
 
-def make_rollout(env: go1_env.Go1Env, actor_hidden, q_hidden, decisions: int, compare: int):
-    """Jitted (params, experts, selector params, selector normaliser, state [2]) -> trace [T, 2]:
-    robot 0 takes the selector's command every decision, robot 1 the fixed tier `compare`."""
+def make_rollout(env: go1_env.Go1Env, actor_hidden, selector: ddqn_speed.Selector, compare: int):
+    """Jitted (params, experts, selector params, selector normaliser, state [2]) -> trace [T, 2],
+    T the route's policy steps rounded up to whole decisions: robot 0 takes the selector's command
+    every selector.decision_steps steps, chosen on its own observation (ddqn_speed.selector_obs:
+    the experts' and its look-ahead scan), robot 1 the fixed tier `compare`."""
     speeds = jnp.asarray(TIERS)
     fixed = jnp.array([-1, compare])
     step = jax.vmap(env.step, (None, 0, 0))
     set_command = jax.vmap(env.set_command)
+    observe = jax.vmap(lambda params, obs, qpos: ddqn_speed.selector_obs(
+        env, selector.look_ahead, params, obs, qpos), (None, 0, 0))
+    decisions = -(-env.cfg.max_steps // selector.decision_steps)
 
     @jax.jit
     def rollout(params, experts, sel_params, sel_norm, state):
         def decision(carry, _):
             state, alive, fell = carry
-            q = ddqn_speed.q_values(q_hidden, sel_params, sel_norm, state.obs)  # [2, 4]
+            obs = observe(params, state.obs, state.data.qpos)  # [2, 235 + K]
+            q = ddqn_speed.q_values(selector.q_hidden, sel_params, sel_norm, obs)  # [2, 4]
             choice = jnp.where(fixed >= 0, fixed, jnp.argmax(q, axis=-1))
             state = set_command(state, speeds[choice])
 
@@ -189,7 +196,7 @@ def make_rollout(env: go1_env.Go1Env, actor_hidden, q_hidden, decisions: int, co
                 return (state, alive, fell), trace
 
             return jax.lax.scan(policy_step, (state, alive, fell), None,
-                                length=ddqn_speed.DECISION_STEPS)
+                                length=selector.decision_steps)
 
         init = (state, jnp.ones(2, bool), jnp.zeros(2, bool))
         _, trace = jax.lax.scan(decision, init, None, length=decisions)
@@ -364,9 +371,7 @@ def video(args: Args) -> list[Path]:
     env = go1_env.Go1Env(cfg, terrain)
     params = env.make_params(terrain)
     experts, actor_hidden, selector = load_policies(args)
-    decisions = -(-cfg.max_steps // ddqn_speed.DECISION_STEPS)
-    rollout = make_rollout(env, actor_hidden, selector.q_hidden, decisions,
-                           TIERS.index(args.compare_speed))
+    rollout = make_rollout(env, actor_hidden, selector, TIERS.index(args.compare_speed))
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -418,7 +423,8 @@ def viewer(args: Args) -> None:
         return env.reset_to(params, noise_key, jnp.array([0, route]), 0.0, 0.0)
 
     @jax.jit
-    def choose(obs):
+    def choose(state):
+        obs = ddqn_speed.selector_obs(env, selector.look_ahead, params, state.obs, state.data.qpos)
         q = ddqn_speed.q_values(selector.q_hidden, selector.params, selector.normalizer, obs)
         return jnp.argmax(q)
 
@@ -452,8 +458,8 @@ def viewer(args: Args) -> None:
                 state, t, tier = restart(), 0, 0
                 mode["restart"] = False
             tick = time.time()
-            if t % ddqn_speed.DECISION_STEPS == 0 or mode["fixed"] >= 0:
-                tier = int(choose(state.obs)) if mode["fixed"] < 0 else mode["fixed"]
+            if t % selector.decision_steps == 0 or mode["fixed"] >= 0:
+                tier = int(choose(state)) if mode["fixed"] < 0 else mode["fixed"]
             mode["tier"] = tier
             state = policy_step(state, jnp.asarray(tier))
             t += 1

@@ -8,11 +8,15 @@ assets/go1.xml. It is the template to copy onto a robot computer. The files come
 `python ddqn_speed.py --export ...` (selector.onnx + .json); each .json sidecar lists what the
 graph expects: the observation layout and scales, the default joint pose, the action scale and
 clip, the PD gains, the torque limits and torque-speed curve, the joints' friction and armature,
-the rates and the height-scan points.
+the rates and the height-scan points; the selector's gives its decision period and the points of
+its own look-ahead height scan.
 
 What it does, in go1_env.py's and ddqn_speed.py's order (observation noise off):
-  - every 0.4 s (the selector's decision period) the selector's Q-values on the current
-    observation pick a speed command and with it the expert that runs until the next decision;
+  - every decision period (selector.json's decision_steps policy steps: 0.4 s for the shipped
+    selectors) the selector's Q-values pick a speed command and with it the expert that runs
+    until the next decision. The selector reads the experts' observation, then its look-ahead
+    scan: the experts' height-scan formula at selector.json's look_ahead points (none for the
+    shipped selectors, whose graph reads the 235 values alone);
   - every 0.02 s (50 Hz) the observation is built from the MuJoCo state exactly as go1_env builds
     it, the expert maps it to joint targets q* = q_default + action_scale * action;
   - every 0.004 s (250 Hz) tau = Kp (q* - q) - Kd qdot, clipped to the torque limits and, in the
@@ -20,7 +24,7 @@ What it does, in go1_env.py's and ddqn_speed.py's order (observation noise off):
     armature are in assets/go1.xml, as in training).
 `DualLayer` is the controller (one `act` per policy step); the rest simulates the robot. On a
 robot, `observe` takes its values from the state estimator (trunk velocity, orientation), the
-joint encoders and an elevation map (the height scan), and the PD law runs on the motor drivers
+joint encoders and an elevation map (the height scans), and the PD law runs on the motor drivers
 (deploy/README.md).
 
 Physics differs from training: the policies were trained in MJX with one solver iteration, and
@@ -136,6 +140,10 @@ class Spec:
     commands: tuple[float, ...]  # m/s: the speed command of each of the selector's Q-values
     experts: tuple[float, ...]  # m/s: the expert of each command, or one expert for all
     decision_steps: int  # policy steps per selector decision
+    look_ahead_points: np.ndarray  # [K, 2] m, the selector's own scan in the same frame; K may be 0
+    look_ahead_offset: float  # m, as scan_offset
+    look_ahead_clip: float
+    look_ahead_scale: float  # its scan's scale in the selector's observation
 
     def expert_for(self, k: int) -> float:
         """The expert that runs command k."""
@@ -149,7 +157,7 @@ def read_sidecar(path: Path) -> dict:
 
 
 def make_spec(robot: dict, sel: dict) -> Spec:
-    obs, scan = robot["observation"], robot["height_scan"]
+    obs, scan, ahead = robot["observation"], robot["height_scan"], sel["look_ahead"]
     return Spec(
         obs_scales={part["name"]: part["scale"] for part in obs["layout"]}, obs_clip=obs["clip"],
         scan_points=np.asarray(scan["points"], np.float64), scan_offset=scan["offset"],
@@ -165,7 +173,10 @@ def make_spec(robot: dict, sel: dict) -> Spec:
         max_yaw_rate=robot["heading"]["max_yaw_rate"], spawn_height=robot["spawn_height"],
         contact_geoms=tuple(robot["contact_geoms"]),
         commands=tuple(float(c) for c in sel["commands"]),
-        experts=tuple(float(e) for e in sel["experts"]), decision_steps=int(sel["decision_steps"]))
+        experts=tuple(float(e) for e in sel["experts"]), decision_steps=int(sel["decision_steps"]),
+        look_ahead_points=np.asarray(ahead["points"], np.float64).reshape(-1, 2),
+        look_ahead_offset=ahead["offset"], look_ahead_clip=ahead["clip"],
+        look_ahead_scale=ahead["scale"])
 
 
 def load_graph(path: Path, threads: int) -> ort.InferenceSession:
@@ -178,10 +189,14 @@ def load_graph(path: Path, threads: int) -> ort.InferenceSession:
 def load_export(export_dir, threads: int = 1):
     """(Spec, {expert speed: graph}, selector graph) from an export folder.
 
-    Refuses experts that are not the files the selector was trained over (the sha256 of each
-    policy.msgpack) and experts that disagree on the robot description."""
+    Refuses a selector sidecar without its look-ahead scan, experts that are not the files the
+    selector was trained over (the sha256 of each policy.msgpack), experts that disagree on the
+    robot description and a selector graph that reads another observation size."""
     folder = Path(export_dir)
     sel = read_sidecar(folder / "selector.json")
+    if "look_ahead" not in sel:
+        raise DeployError(f"{folder / 'selector.json'} has no look_ahead (the selector's own "
+                          "height scan): export it again with ddqn_speed.py --export")
     trained = {float(t["speed"]): t["sha256"] for t in sel["trained_over"]}
     experts, robot = {}, None
     for speed in (float(s) for s in sel["experts"]):
@@ -194,7 +209,14 @@ def load_export(export_dir, threads: int = 1):
             raise DeployError(f"{path} describes another robot or control than the other experts")
         robot = {k: side[k] for k in ROBOT_KEYS}
         experts[speed] = load_graph(folder / side["onnx"], threads)
-    return make_spec(robot, sel), experts, load_graph(folder / sel["onnx"], threads)
+    spec, selector = make_spec(robot, sel), load_graph(folder / sel["onnx"], threads)
+    size = sum(part["size"] for part in robot["observation"]["layout"])
+    width = selector.get_inputs()[0].shape[1]
+    if width != size + len(spec.look_ahead_points):
+        raise DeployError(f"{folder / sel['onnx']} reads {width} observations, not the experts' "
+                          f"{size} + selector.json's {len(spec.look_ahead_points)} look-ahead "
+                          "points")
+    return spec, experts, selector
 
 
 # ----------------------------------------------------------------------------------------------
@@ -261,15 +283,15 @@ def ground_of(model: mujoco.MjModel) -> Ground:
                   scale=2 * sx / (ncol - 1))
 
 
-def height_scan(spec: Spec, ground: Ground, qpos) -> np.ndarray:
-    """clip(trunk z - offset - ground height, +-clip) at the scan points turned by the trunk's
-    yaw (not its roll or pitch), [187]."""
+def height_scan(ground: Ground, qpos, points: np.ndarray, offset: float, clip: float) -> np.ndarray:
+    """clip(trunk z - offset - ground height, +-clip) at points [P, 2] of the trunk's frame (x
+    forward, y left) turned by the trunk's yaw (not its roll or pitch), [P]."""
     yaw = yaw_of(qpos[3:7])
     c, s = math.cos(yaw), math.sin(yaw)
-    p = spec.scan_points
+    p = points
     world = qpos[:2] + np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]], -1)
-    scan = qpos[2] - spec.scan_offset - ground.height_at(world)
-    return np.clip(scan, -spec.scan_clip, spec.scan_clip)
+    scan = qpos[2] - offset - ground.height_at(world)
+    return np.clip(scan, -clip, clip)
 
 
 def heading_command(spec: Spec, heading: float, qpos) -> float:
@@ -291,9 +313,18 @@ def observe(spec: Spec, ground: Ground, qpos, qvel, command, last_action) -> np.
         (qpos[7:] - spec.default_pose) * sc["dof_pos"],
         qvel[6:] * sc["dof_vel"],
         np.asarray(last_action) * sc["last_action"],
-        height_scan(spec, ground, qpos) * sc["height_scan"],
+        height_scan(ground, qpos, spec.scan_points, spec.scan_offset, spec.scan_clip)
+        * sc["height_scan"],
     ])
     return np.clip(obs, -spec.obs_clip, spec.obs_clip).astype(np.float32)
+
+
+def selector_obs(spec: Spec, ground: Ground, qpos, obs) -> np.ndarray:
+    """The selector's observation, float32 [235 + K] (ddqn_speed.selector_obs): the experts'
+    observation obs [235], then its look-ahead scan, scale * height_scan at its K points."""
+    scan = height_scan(ground, qpos, spec.look_ahead_points, spec.look_ahead_offset,
+                       spec.look_ahead_clip)
+    return np.concatenate([obs, scan * spec.look_ahead_scale]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -324,7 +355,7 @@ class DualLayer:
         self.command[2] = heading_command(spec, self.heading, qpos)
         obs = observe(spec, ground, qpos, qvel, self.command, self.last_action)
         if self.t % spec.decision_steps == 0:  # the upper layer: a speed, and so an expert
-            q = self.selector.run(None, {"obs": obs[None]})[0][0]
+            q = self.selector.run(None, {"obs": selector_obs(spec, ground, qpos, obs)[None]})[0][0]
             k = int(np.argmax(q)) if self.fixed is None else self.fixed
             self.command[0] = spec.commands[k]
             obs[9] = self.command[0] * spec.obs_scales["command"][0]  # go1_env's set_command

@@ -100,7 +100,8 @@ def run(args: Args) -> dict:
     rule = np.repeat(np.arange(len(RULES)), args.routes)
     expert = np.array([ONE_EXPERT.get(name, -1) for name in RULES])[rule]
     plan = evaluate.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)),
-                         fixed=np.full(rule.size, -1), selector=np.zeros_like(rule), expert=expert)
+                         fixed=np.full(rule.size, -1), selector=np.full(rule.size, -1),
+                         expert=expert, every=np.ones_like(rule))
     table = jnp.asarray([[r[name] for name in TYPES] for r in RULES.values()])  # [rules, types]
     column_under = rule_columns(env, terrains)
 

@@ -3,9 +3,11 @@
 #   1. the four experts, `python ppo_expert.py --speed S` (S = 0.5 1.5 2.5 3.5), side by side on
 #      one GPU, into runs/ppo_<S>;
 #   2. then the two selectors over them, `python ddqn_speed.py` and `python ddqn_speed.py
-#      --experts single`, side by side, into runs/ddqn_four and runs/ddqn_single;
-#   3. then it installs what evaluate.py loads into assets/experts/<S>/ and assets/selectors/<kind>/
-#      and prints a table of each run's env steps, wall time and cards.
+#      --experts single`, side by side, into runs/ddqn_four and runs/ddqn_single, and installs
+#      what evaluate.py loads into assets/experts/<S>/ and assets/selectors/<four|single>/;
+#   3. then the selector variants (ddqn_speed.SELECTOR_VARIANTS: `python ddqn_speed.py <flags>`)
+#      side by side into runs/ddqn_<name>, installs each into assets/selectors/<name>/ and prints
+#      a table of each run's env steps, wall time and cards.
 #   usage: scripts/train_all.sh [CHUNK_S]      (seconds of training per call, 10..540, default 540)
 # Each call trains the first unfinished stage for at most CHUNK_S seconds: each of its runs that
 # has not reached its end resumes its checkpoint.msgpack (or starts), and is stopped with SIGTERM
@@ -23,10 +25,11 @@
 #                  e.g. small sizes and --allow-cpu to try the pipeline on a CPU; pass the same
 #                  ones on every call (a resume takes its settings from the command line)
 #   PYTHON         the interpreter (default python3)
-#   OUT            with it set, each run's light files (checkpoint.msgpack, its policy.msgpack or
-#                  selector.msgpack, log.csv, curve.png, choices.md/png, train.log: not the robots'
-#                  envstate.msgpack) are packed into $OUT/<run>.tar and train_all.csv copied there:
-#                  unpack the tars into RUNS on another machine to go on there.
+#   OUT            with it set, the light files of each run of the stage this call trained
+#                  (checkpoint.msgpack, its policy.msgpack or selector.msgpack, log.csv, curve.png,
+#                  choices.md/png, train.log: not the robots' envstate.msgpack) are packed into
+#                  $OUT/<run>.tar and train_all.csv copied there: unpack the tars into RUNS on
+#                  another machine to go on there.
 # Relative paths are taken from the repository root, where the script runs.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -54,7 +57,10 @@ sys.path.insert(0, ".")
 import ddqn_speed, ppo_expert
 
 runs, mode, rest = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
-if mode == "state":
+if mode == "variants":
+    for name, flags in ddqn_speed.SELECTOR_VARIANTS.items():
+        print(name, shlex.join(flags))
+elif mode == "state":
     for name, command in zip(rest[::2], rest[1::2]):
         script, *flags = shlex.split(command)
         mod = ppo_expert if script == "ppo_expert.py" else ddqn_speed
@@ -74,9 +80,11 @@ if mode == "state":
 else:
     print(f"\n{'stage':9s}  {'run':11s}  {'env steps':>13s}  {'runs':>4s}  {'wall s':>7s}  "
           f"{'iterations s':>12s}  card")
+    variants = [f"ddqn_{name}" for name in ddqn_speed.SELECTOR_VARIANTS]
     for stage, names, light in (("experts", [f"ppo_{s}" for s in ppo_expert.TIER_STEPS],
                                  "policy.msgpack"),
-                                ("selectors", ["ddqn_four", "ddqn_single"], "selector.msgpack")):
+                                ("selectors", ["ddqn_four", "ddqn_single"], "selector.msgpack"),
+                                ("variants", variants, "selector.msgpack")):
         for name in names:
             if not (runs / name / light).is_file():
                 continue
@@ -109,15 +117,22 @@ from_of() {  # $1 run folder: the flags that continue it, or start it there
   else echo "--out-dir $1"; fi
 }
 
-declare -A cmd
+declare -A cmd variant_flags
 expert_runs=$(printf 'ppo_%s ' $SPEEDS); selector_runs="ddqn_four ddqn_single"
+variants=$(helper variants) || exit 1
+while read -r name flags; do variant_flags[$name]=$flags; done <<< "$variants"
+variant_names=$(echo "$variants" | awk '{print $1}'); variant_runs=$(printf 'ddqn_%s ' $variant_names)
 expert_dir=$RUNS/experts
 commands() {  # each run's command line as it stands: resume or start
-  local s
+  local s v
   for s in $SPEEDS; do cmd[ppo_$s]="ppo_expert.py --speed $s $(from_of $RUNS/ppo_$s) $EXPERT_ARGS"; done
   cmd[ddqn_four]="ddqn_speed.py $(from_of $RUNS/ddqn_four) --expert-dir $expert_dir $SELECTOR_ARGS"
   cmd[ddqn_single]="ddqn_speed.py --experts single $(from_of $RUNS/ddqn_single)"
   cmd[ddqn_single]+=" --expert-dir $expert_dir $SELECTOR_ARGS"
+  for v in $variant_names; do
+    cmd[ddqn_$v]="ddqn_speed.py ${variant_flags[$v]} $(from_of $RUNS/ddqn_$v)"
+    cmd[ddqn_$v]+=" --expert-dir $expert_dir $SELECTOR_ARGS"
+  done
 }
 
 todo() {  # $@ run names: those not finished (the helper's status on bad input)
@@ -128,11 +143,11 @@ todo() {  # $@ run names: those not finished (the helper's status on bad input)
   echo "$out" | awk '$2 != "done" {print $1}'
 }
 
-pack() {
+pack() {  # $@ the runs of the stage this call trained
   [ -n "$OUT" ] || return 0
   mkdir -p "$OUT"
   local r files
-  for r in $expert_runs $selector_runs; do
+  for r in "$@"; do
     [ -d "$RUNS/$r" ] || continue
     files=$(cd "$RUNS" && ls $r/checkpoint.msgpack $r/policy.msgpack $r/selector.msgpack \
       $r/log.csv $r/curve.png $r/choices.md $r/choices.png $r/train.log 2>/dev/null)
@@ -170,27 +185,32 @@ train() {  # $1 stage, then its runs: side by side for one chunk, the GPU's memo
   done
   echo "$(date -u +%FT%TZ),$stage,$((SECONDS - t0)),$card,$*" >> "$RUNS/train_all.csv"
   for r in "$@"; do grep -E '^(done|stopped)' "$RUNS/$r/train.log" | tail -n 1 | sed "s/^/$r: /"; done
-  if [ $failed -eq 1 ]; then pack; exit 1; fi
+  if [ $failed -eq 1 ]; then pack "$@"; exit 1; fi
 }
 
-install() {
-  local s k
-  for s in $SPEEDS; do
-    mkdir -p "$INSTALL/experts/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$RUNS/ppo_$s/log.csv" \
-      "$RUNS/ppo_$s/curve.png" "$INSTALL/experts/$s/" || exit 1
-  done
-  for k in four single; do
+install_selectors() {  # $@ selector names
+  local k
+  for k in "$@"; do
     mkdir -p "$INSTALL/selectors/$k" && cp "$RUNS/ddqn_$k/selector.msgpack" "$RUNS/ddqn_$k/log.csv" \
       "$RUNS/ddqn_$k/curve.png" "$RUNS/ddqn_$k/choices.md" "$RUNS/ddqn_$k/choices.png" \
       "$INSTALL/selectors/$k/" || exit 1
   done
+}
+
+install() {
+  local s
+  for s in $SPEEDS; do
+    mkdir -p "$INSTALL/experts/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$RUNS/ppo_$s/log.csv" \
+      "$RUNS/ppo_$s/curve.png" "$INSTALL/experts/$s/" || exit 1
+  done
+  install_selectors four single
   echo "installed the experts into $INSTALL/experts/ and the selectors into $INSTALL/selectors/"
 }
 
 experts_left=$(todo $expert_runs) || exit $?
 if [ -n "$experts_left" ]; then
   train experts $experts_left
-  pack
+  pack $expert_runs
   left=$(todo $expert_runs) || exit $?
   if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"
   else echo "the experts are done; the next call trains the selectors"; fi
@@ -202,9 +222,21 @@ done
 selectors_left=$(todo $selector_runs) || exit $?
 if [ -n "$selectors_left" ]; then
   train selectors $selectors_left
+  pack $selector_runs
   left=$(todo $selector_runs) || exit $?
-  if [ -n "$left" ]; then pack; echo "not finished:" $left "(the next call goes on)"; exit 3; fi
+  if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
+  install
+  echo "the selectors are done; the next call trains the variants"
+  exit 3
 fi
-pack
+variants_left=$(todo $variant_runs) || exit $?
+if [ -n "$variants_left" ]; then
+  train variants $variants_left
+  pack $variant_runs
+  left=$(todo $variant_runs) || exit $?
+  if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
+fi
 install
+install_selectors $variant_names
+echo "installed the variants into $INSTALL/selectors/<name>/"
 helper table

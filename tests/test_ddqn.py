@@ -230,7 +230,7 @@ def test_command_changes_only_at_decisions(expert_dir):
         def decide(state, action):
             start = state.data.qpos[:2], go1_env.yaw_of(state.data.qpos[3:7])
             state, out = ddqn_speed.decision_window(rec, hidden, params, experts, state, action,
-                                                    None, args.sigma)
+                                                    None, args)
             return state, (out, start)
 
         return jax.lax.scan(decide, state, choices)
@@ -250,6 +250,58 @@ def test_command_changes_only_at_decisions(expert_dir):
     want = np.sum((xy_end - np.asarray(xy0)) * heading, -1) / (DECISION_STEPS * env.cfg.ctrl_dt)
     np.testing.assert_allclose(speed, want, rtol=1e-4, atol=1e-5)
     assert np.all((np.asarray(reward) > 0) & (np.asarray(reward) <= 1))
+
+
+def test_look_ahead_points_lie_ahead_along_the_heading(expert_dir):
+    pts = ddqn_speed.look_ahead_points(0.3, 0.1, (-0.15, 0.0, 0.15))
+    np.testing.assert_allclose(pts, [[x, y] for x in (0.1, 0.2, 0.3) for y in (-0.15, 0.0, 0.15)],
+                               atol=1e-6)
+    assert ddqn_speed.look_ahead_points(0.0, 0.1, (0.0,)).shape == (0, 2)
+    assert ddqn_speed.Args(look_ahead_m=3.0).obs_size == OBS_SIZE + 90
+    env, params = go1_env.make_env(ddqn_speed.Args().env, seed=0)
+    state = env.reset(params, jax.random.PRNGKey(0))
+    qpos = state.data.qpos.at[3:7].set(go1_env.yaw_quat(jnp.float32(np.pi / 2)))  # facing +y
+    obs = ddqn_speed.selector_obs(env, pts, params, state.obs, qpos)
+    assert obs.shape == (OBS_SIZE + 9,)
+    np.testing.assert_array_equal(obs[:OBS_SIZE], state.obs)
+    # point (x ahead, y left) of a robot facing +y lies at world (-y, +x) from the trunk
+    world = np.asarray(qpos[:2]) + np.stack([-pts[:, 1], pts[:, 0]], -1)
+    ground = np.asarray(env.terrain_height(params, jnp.asarray(world)))
+    want = np.clip(float(qpos[2]) - 0.5 - ground, -1.0, 1.0) * go1_env.OBS_SCALES["height"]
+    np.testing.assert_allclose(obs[OBS_SIZE:], want, atol=1e-5)
+    assert ddqn_speed.selector_obs(env, pts[:0], params, state.obs, qpos) is state.obs
+
+
+def test_window_length_fall_penalty_and_next_observation(expert_dir):
+    """--decision-steps sets the window; a fall's decision pays --fall-penalty on top of Eq. 4;
+    next_obs is the selector observation (with its look-ahead) where the window ended."""
+    base = ddqn_speed.Args(expert_dir=str(expert_dir), decision_steps=10, look_ahead_m=0.2)
+    env, params = go1_env.make_env(base.env, seed=0)
+    experts, hidden, _ = ddqn_speed.load_experts(expert_dir, TIERS)
+    rec = RecordingEnv(env)
+    state = env.reset(params, jax.random.PRNGKey(1))
+    upside_down = state.replace(data=state.data.replace(  # the trunk rolled over: it falls at once
+        qpos=state.data.qpos.at[3:7].set(jnp.array([0.0, 1.0, 0.0, 0.0]))))
+    outs = {}
+    for penalty in (0.0, 4.0):
+        args = dataclasses.replace(base, fall_penalty=penalty)
+        for name, start in (("walk", state), ("fall", upside_down)):
+            rec.calls.clear()
+            end, out = jax.jit(lambda p, ex, s: ddqn_speed.decision_window(
+                rec, hidden, p, ex, s, jnp.int32(2), None, args))(params, experts, start)
+            jax.effects_barrier()
+            assert len(rec.calls) == 10
+            outs[name, penalty] = (end, out)
+    for penalty in (0.0, 4.0):
+        end, (reward, next_obs, terminal, ended, _) = outs["walk", penalty]
+        assert float(terminal) == 0.0 and not bool(ended)
+        assert next_obs.shape == (OBS_SIZE + 6,)
+        np.testing.assert_array_equal(next_obs, ddqn_speed.selector_obs(
+            env, base.look_ahead_points, params, end.obs, end.data.qpos))
+    np.testing.assert_array_equal(outs["walk", 0.0][1][0], outs["walk", 4.0][1][0])
+    fall0, fall4 = outs["fall", 0.0][1], outs["fall", 4.0][1]
+    assert float(fall0[2]) == float(fall4[2]) == 1.0  # terminal
+    assert float(fall0[0]) - float(fall4[0]) == pytest.approx(4.0)
 
 
 # -- a tiny training run ------------------------------------------------------------------------
@@ -297,6 +349,28 @@ def test_end_to_end(ddqn_run, expert_dir):
     assert "done: 8,000 env steps" in ddqn_run.stdout
     resume = [line for line in ddqn_run.stdout.splitlines() if line.startswith("resume")]
     assert len(resume) == 1 and f"--resume {out / 'checkpoint.msgpack'}" in resume[0]
+
+
+def test_a_variant_trains_and_its_file_describes_it(expert_dir, tmp_path, run_train):
+    """A look-ahead, 5 Hz, fall-priced selector: 50 decisions per episode, a 244-wide Q-network
+    input, and a selector file that says so."""
+    args = ddqn_speed.Args(**{**TINY, "iterations": 1, "learning_starts": 0}, look_ahead_m=0.3,
+                           decision_steps=10, fall_penalty=5.0, expert_dir=str(expert_dir),
+                           out_dir=str(tmp_path / "run"))
+    record = []
+    run_train(ddqn_speed, args, record)
+    ts = record[-1]
+    assert ts.replay.obs.shape[1] == OBS_SIZE + 9 and int(ts.replay.size) == 8 * 50
+    assert ts.normalizer.mean.shape == (OBS_SIZE + 9,)
+    row = next(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert int(row["env_steps"]) == 8 * 500 and np.isfinite(float(row["losses/td_loss"]))
+    table = [line.split("|")[1:-1] for line in (tmp_path / "run" / "choices.md").read_text()
+             .splitlines() if line.startswith("| ") and "terrain type" not in line]
+    assert sum(int(r[1]) for r in table) == TINY["report_episodes"] * 50
+    sel = ddqn_speed.load_selector(tmp_path / "run" / "selector.msgpack")
+    assert sel.decision_steps == 10
+    np.testing.assert_allclose(sel.look_ahead, args.look_ahead_points)
+    assert sel.params["Dense_0"]["kernel"].shape == (OBS_SIZE + 9, 32)
 
 
 def test_selector_episodes_draw_their_noise_level(ddqn_run):
@@ -390,6 +464,24 @@ def test_resume_continues_exactly(ddqn_run, tmp_path, run_train):
     first, second = meta["runs"]
     assert "--resume" in second["command"] and "--resume" not in first["command"]
     assert meta["wall_time_s"] == pytest.approx(first["wall_time_s"] + second["wall_time_s"], abs=0.11)
+
+
+def test_resume_without_the_robots_starts_fresh_episodes(ddqn_run, tmp_path, run_train):
+    """A checkpoint moved without its envstate.msgpack resumes with fresh robots: the networks,
+    optimiser and replay go on from the checkpoint."""
+    first, _ = ddqn_run.states
+    out = tmp_path / "moved"
+    sel = ddqn_speed.load_selector(ddqn_run.out / "selector.msgpack")
+    ddqn_speed.save_checkpoint(out / "checkpoint.msgpack", ddqn_run.args, first, sel.trained_over,
+                               {**sel.meta, "iteration": 1, "env_steps": 4000})
+    (out / "envstate.msgpack").unlink()
+    args = dataclasses.replace(ddqn_run.args, resume=str(out / "checkpoint.msgpack"), out_dir=None,
+                               overwrite=False, report_episodes=0)
+    record = []
+    stdout = run_train(ddqn_speed, args, record)
+    assert "note: no envstate.msgpack of this iteration" in stdout
+    assert [int(s.iteration) for s in record] == [2] and (out / "envstate.msgpack").is_file()
+    assert int(record[0].replay.size) == int(first.replay.size) + 8 * 25
 
 
 def test_resume_refuses_other_settings_or_experts(ddqn_run, expert_dir, tmp_path):
@@ -570,6 +662,13 @@ def test_each_selector_kind_defaults_to_its_recipe(tmp_path):
     (["--buffer-size", "100"], "error: --buffer-size 100 must hold one decision of every robot"),
     (["--env.terrain.seed", "997"], "error: --env.terrain.seed 997: the training maps' seeds"),
     (["--env.auto-reset"], "error: --env.auto-reset must stay off"),
+    (["--decision-steps", "15"], "error: --decision-steps 15 must be even"),
+    (["--decision-steps", "600"], "error: --decision-steps 600 must lie in [2, 500]"),
+    (["--decision-steps", "6"], "error: --decision-steps 6 must be even (Eq. 4 takes the "
+                                "window's halves) and divide the episode's 500"),
+    (["--look-ahead-m", "0.05"], "error: --look-ahead-m 0.05 is shorter than one"),
+    (["--look-ahead-m", "1", "--look-ahead-lines"], "error: --look-ahead-lines needs at least"),
+    (["--fall-penalty", "-1"], "error: --fall-penalty -1.0 must lie in [0, 1000]"),
 ])
 def test_bad_flags_exit_2_with_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as e:

@@ -1,6 +1,7 @@
 """The ONNX export (ppo_expert.py / ddqn_speed.py --export) and deploy/run_onnx.py, the runner that
-needs no JAX: the graphs reproduce the JAX networks, the runner's numpy observation is go1_env's,
-its controller takes a rollout's decisions and actions, and it walks in plain MuJoCo."""
+needs no JAX: the graphs reproduce the JAX networks, the runner's numpy observation is go1_env's
+and its selector observation ddqn_speed's (with a look-ahead scan too), its controller takes a
+rollout's decisions and actions, and it walks in plain MuJoCo."""
 
 import json
 import math
@@ -42,9 +43,28 @@ def export_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def look_ahead_export(export_dir, tmp_path_factory):
+    """(folder, selector.msgpack): the four experts' export beside a selector that decides every
+    10 steps on the experts' observation and a look-ahead scan of 18 points (0.2-1.2 m ahead on
+    three lines), with a fresh 8-wide Q-network, trained over the shipped experts' files."""
+    out = tmp_path_factory.mktemp("look_ahead")
+    for path in export_dir.glob("expert_*"):
+        shutil.copy(path, out)
+    args = ddqn_speed.Args(look_ahead_m=1.2, look_ahead_spacing_m=0.2, decision_steps=10,
+                           q_hidden=(8,))
+    q_params = ddqn_speed.QNetwork(args.q_hidden).init(
+        jax.random.key(0), jnp.zeros((1, args.obs_size)))["params"]
+    path = out / "selector.msgpack"
+    ddqn_speed.save_selector(path, args, q_params, ddqn_speed.normalizer_init(args.obs_size),
+                             ddqn_speed.load_selector(SELECTOR).trained_over, {})
+    ddqn_speed.export_onnx(path, out)
+    return out, path
+
+
+@pytest.fixture(scope="module")
 def recorded(eval_env):
     """1,000 states of robots walking the eval map (noise off) as evaluate.py runs them: every
-    DECISION_STEPS steps the selector (robots 0-3) or a fixed command (robots 4-7, FIXED) picks
+    decision_steps steps the selector (robots 0-3) or a fixed command (robots 4-7, FIXED) picks
     the speed command and with it the expert. Per step, [T, N, ...]: obs (after the command is
     set), the qpos, qvel, command and last_action it was built from, the action taken, the
     command's tier index and whether the episode ended in that step."""
@@ -58,7 +78,7 @@ def recorded(eval_env):
     state = eval_env.reset_to(eval_env.params, keys, tiles, HEADINGS, jnp.zeros(N))
     out = {k: [] for k in FIELDS}
     for t in range(STEPS):
-        if t % ddqn_speed.DECISION_STEPS == 0:
+        if t % sel.decision_steps == 0:
             choice = jnp.where(FIXED >= 0, FIXED, choose(state.obs))
             state = eval_env.set_command(state, jnp.asarray(TIERS)[choice])
         action = act(choice, state.obs)
@@ -138,6 +158,10 @@ def test_sidecars_describe_the_env(export_dir, eval_env):
     selector = json.loads((export_dir / "selector.json").read_text())
     assert selector["commands"] == selector["experts"] == list(TIERS)
     assert selector["decision_steps"] == ddqn_speed.DECISION_STEPS
+    ahead, scan = selector["look_ahead"], expert["height_scan"]
+    assert ahead["points"] == []  # the shipped selector reads the experts' observation alone
+    assert (ahead["offset"], ahead["clip"]) == (scan["offset"], scan["clip"])
+    assert ahead["scale"] == next(p["scale"] for p in layout if p["name"] == "height_scan")
 
 
 def test_runner_pd_torque_is_go1_envs(export_dir, eval_env):
@@ -220,9 +244,72 @@ def test_runner_reproduces_the_rollout(export_dir, eval_scene, recorded):
             action = controller.last_action
             worst = max(worst, float(np.abs(action - recorded["action"][t, i]).max()))
             np.testing.assert_allclose(target, spec.default_pose + spec.action_scale * action)
-        want = [TIERS[c] for c in recorded["choice"][::ddqn_speed.DECISION_STEPS, i]]
+        want = [TIERS[c] for c in recorded["choice"][::spec.decision_steps, i]]
         assert controller.chosen == want, (i, controller.chosen, want)
     assert worst < 1e-4, worst
+
+
+class Recording:
+    """A selector graph that keeps every observation it is given."""
+
+    def __init__(self, graph):
+        self.graph, self.inputs = graph, []
+
+    def run(self, names, feeds):
+        self.inputs.append(feeds["obs"][0].copy())
+        return self.graph.run(names, feeds)
+
+
+def test_runner_selector_obs_has_the_look_ahead(look_ahead_export, eval_scene, eval_env,
+                                                recorded):
+    """With a look-ahead scan in selector.json, the runner's selector observation equals
+    ddqn_speed.selector_obs on uneven ground (so the points' order and signs count), its ONNX
+    Q-values the JAX ones, and the controller asks the selector every 10 steps with it."""
+    folder, path = look_ahead_export
+    spec, experts, graph = run_onnx.load_export(folder)
+    sel = ddqn_speed.load_selector(path)
+    k = len(sel.look_ahead)
+    assert k == 18 and spec.decision_steps == sel.decision_steps == 10
+    np.testing.assert_allclose(spec.look_ahead_points, sel.look_ahead)
+    ground = run_onnx.ground_of(eval_scene[1])
+    jax_obs = jax.jit(jax.vmap(lambda obs, qpos: ddqn_speed.selector_obs(
+        eval_env.env, sel.look_ahead, eval_env.params, obs, qpos)))
+    want = np.asarray(jax_obs(recorded["obs"].reshape(-1, go1_env.OBS_SIZE),
+                              recorded["qpos"].reshape(-1, 19))).reshape(STEPS, N, -1)
+    got = np.stack([[run_onnx.selector_obs(spec, ground, recorded["qpos"][t, i].astype(np.float64),
+                                           runner_obs(spec, ground, recorded, t, i))
+                     for i in range(N)] for t in range(STEPS)])
+    assert got.shape == want.shape == (STEPS, N, go1_env.OBS_SIZE + k)
+    assert np.abs(got - want).max() < 2e-5, np.abs(got - want).max()  # as the experts' scan
+    ahead = want[..., go1_env.OBS_SIZE:]
+    assert ahead.std(-1).mean() > 0.05  # uneven ground under the points, not one height
+    flat = got.reshape(-1, got.shape[-1])
+    q_jax = np.asarray(ddqn_speed.q_values(sel.q_hidden, sel.params, sel.normalizer, flat))
+    np.testing.assert_allclose(graph.run(None, {"obs": flat})[0], q_jax, rtol=1e-6, atol=1e-5)
+    i = next(i for i in range(N) if not recorded["done"][:25, i].any())
+    recording = Recording(graph)
+    controller = run_onnx.DualLayer(spec, experts, recording)
+    controller.reset(heading=float(HEADINGS[i]))
+    for t in range(25):
+        controller.act(ground, recorded["qpos"][t, i].astype(np.float64),
+                       recorded["qvel"][t, i].astype(np.float64))
+    assert len(recording.inputs) == len(controller.chosen) == 3  # steps 0, 10 and 20
+    for inputs, t in zip(recording.inputs, (0, 10, 20)):
+        assert inputs.shape == (go1_env.OBS_SIZE + k,)
+        np.testing.assert_allclose(inputs[go1_env.OBS_SIZE:], ahead[t, i], rtol=0, atol=2e-5)
+
+
+def test_runner_refuses_a_selector_without_look_ahead(export_dir, tmp_path, capsys):
+    """A selector.json without its look-ahead scan is refused, in one line."""
+    bad = tmp_path / "export"
+    shutil.copytree(export_dir, bad)
+    side = json.loads((bad / "selector.json").read_text())
+    del side["look_ahead"]
+    (bad / "selector.json").write_text(json.dumps(side))
+    with pytest.raises(SystemExit) as e:
+        run_onnx.main(run_onnx.parse_args(["--export-dir", str(bad)]))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "look_ahead" in err[0], err
 
 
 def test_runner_walks_in_plain_mujoco(export_dir):

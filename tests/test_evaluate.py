@@ -100,8 +100,24 @@ def test_plan_gives_every_method_the_same_routes():
     assert (plan.fixed[plan.method >= 5] == -1).all()
     assert (plan.expert[plan.method == 5] == TIERS.index(2.5)).all()
     assert (plan.expert[plan.method == 6] == -1).all()
-    assert plan.selector[plan.method == 5].tolist() == [1, 1, 1]
-    assert plan.selector[plan.method == 6].tolist() == [2, 2, 2]
+    assert plan.selectors == ("single", "four")
+    assert plan.selector[plan.method == 5].tolist() == [0, 0, 0]
+    assert plan.selector[plan.method == 6].tolist() == [1, 1, 1]
+    assert (plan.selector[plan.method <= 4] == -1).all()
+    assert plan.tick == ddqn_speed.DECISION_STEPS and (plan.every == 1).all()
+
+
+def test_plan_ticks_at_the_fastest_selector():
+    """A 5 Hz variant (10 steps) beside the 2.5 Hz selectors: ticks of 10 steps, the 20-step
+    robots deciding at every second tick."""
+    plan = evaluate.make_plan((4, 6, 7, 8), 2, variants=("fast", "look"),
+                              decision_steps={"four": 20, "fast": 10, "look": 20})
+    assert plan.selectors == ("four", "fast", "look")
+    assert plan.tick == 10
+    assert plan.every[plan.method == 7].tolist() == [1, 1]
+    assert (plan.every[plan.method != 7] == 2).all()
+    assert plan.selector[plan.method == 8].tolist() == [2, 2]
+    assert (plan.expert[plan.method >= 6] == -1).all()
 
 
 def test_command_use_counts_only_the_steps_walked():
@@ -232,10 +248,71 @@ def random_checkpoints(tmp_path_factory):
         _, _, files = ddqn_speed.load_experts(args.expert_dir, speeds)
         q = ddqn_speed.QNetwork(args.q_hidden).init(jax.random.PRNGKey(1),
                                                     jnp.zeros(go1_env.OBS_SIZE))["params"]
-        ddqn_speed.save_selector(root / "selectors" / kind / "selector.msgpack",
-                                 json.dumps(dataclasses.asdict(args)), speeds, q,
+        ddqn_speed.save_selector(root / "selectors" / kind / "selector.msgpack", args, q,
                                  ddqn_speed.normalizer_init(), files, {"command": "test"})
+    # a variant over the four experts: its own 0.3 m look-ahead scan (9 points), 5 Hz
+    args = ddqn_speed.Args(expert_dir=str(root / "experts"), q_hidden=(16,), look_ahead_m=0.3,
+                           decision_steps=10)
+    _, _, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
+    q = ddqn_speed.QNetwork(args.q_hidden).init(jax.random.PRNGKey(2),
+                                                jnp.zeros(args.obs_size))["params"]
+    ddqn_speed.save_selector(root / "selectors" / "fastlook" / "selector.msgpack", args, q,
+                             ddqn_speed.normalizer_init(args.obs_size), files,
+                             {"runs": [{"command": "python ddqn_speed.py --look-ahead-m 0.3 "
+                                                   "--decision-steps 10"}]})
     return root
+
+
+def rollout_pieces(root, methods, variants=()):
+    """The env of map 1000, its params on a map axis, a Plan of one route per method, and the
+    loaded policies of random_checkpoints."""
+    args = evaluate.Args(expert_dir=str(root / "experts"), variants=tuple(variants),
+                         selector_dir=str(root / "selectors"),
+                         selector_four=str(root / "selectors/four/selector.msgpack"),
+                         selector_single=str(root / "selectors/single/selector.msgpack"))
+    pol = evaluate.load_policies(args, methods)
+    env, one_map = go1_env.make_env(evaluate.eval_env_config(), seed=1000)
+    plan = evaluate.make_plan(methods, 3, variants,
+                              {n: spec.decision_steps for n, spec in pol.specs.items()})
+    return env, evaluate.stack_params([one_map]), plan, pol
+
+
+def test_a_look_ahead_selector_decides_on_its_own_observation(random_checkpoints):
+    """Method 7's first command is the argmax of its Q-network on ddqn_speed.selector_obs: the
+    experts' observation and its look-ahead scan."""
+    env, params, plan, pol = rollout_pieces(random_checkpoints, (7,), ("fastlook",))
+    spec = pol.specs["fastlook"]
+    assert spec.look_ahead.shape == (9, 2) and spec.decision_steps == 10 and plan.tick == 10
+    start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 1)
+    walk = start(params)
+    one_map = jax.tree.map(lambda x: x[0], params)
+    obs = jax.vmap(lambda o, q: ddqn_speed.selector_obs(env, spec.look_ahead, one_map, o, q))(
+        walk.state.obs[0], walk.state.data.qpos[0])
+    assert obs.shape == (3, go1_env.OBS_SIZE + 9)
+    sel = pol.sels["fastlook"]
+    want = np.asarray(TIERS)[np.argmax(np.asarray(ddqn_speed.q_values(
+        spec.q_hidden, sel["params"], sel["normalizer"], obs)), axis=-1)]
+    _, trace = chunk(params, pol.experts, pol.sels, walk)
+    np.testing.assert_array_equal(np.asarray(trace["command"])[0, 0], want)
+
+
+def test_each_robot_decides_at_its_own_period(random_checkpoints):
+    """A rule that names a new tier every 10 steps: the 5 Hz variant's robots (method 7) follow
+    it at every tick, the paper's selector (method 6) at every second one."""
+    env, params, plan, pol = rollout_pieces(random_checkpoints, (6, 7), ("fastlook",))
+
+    def rule(params, state):  # [maps, R]: tier (steps so far // 10) mod 4
+        return (state.step_count // 10) % len(TIERS)
+
+    start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 6,
+                                         command_rule=rule)
+    _, trace = chunk(params, pol.experts, pol.sels, start(params))
+    command = np.asarray(trace["command"])[:, 0]  # [60 steps, R]
+    t = np.arange(60)
+    np.testing.assert_array_equal(command[:, plan.method == 7],
+                                  np.asarray(TIERS)[(t // 10) % 4][:, None].repeat(3, 1))
+    np.testing.assert_array_equal(command[:, plan.method == 6],
+                                  np.asarray(TIERS)[(t // 20 * 2) % 4][:, None].repeat(3, 1))
 
 
 def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
@@ -245,7 +322,8 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
            "--methods", "1", "4", "5", "6", "--episodes", "1", "--out", str(out),
            "--expert-dir", str(root / "experts"),
            "--selector-four", str(root / "selectors/four/selector.msgpack"),
-           "--selector-single", str(root / "selectors/single/selector.msgpack")]
+           "--selector-single", str(root / "selectors/single/selector.msgpack"),
+           "--selector-dir", str(root / "selectors"), "--variants", "fastlook"]
     run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "simulated 10.0 s of 10 s" in run.stdout
@@ -254,19 +332,23 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     for m, paper in ((1, "4.8"), (4, "20.5"), (5, "24.2"), (6, "25.5")):
         assert any(line.startswith(f"| {m} |") and f"| {paper} |" in line
                    for line in table.splitlines())
+    # the variant: its own row, no paper value, and the command that trained it
+    assert any(line.startswith("| 7 | dual layer, selector 'fastlook' | - |")
+               for line in table.splitlines())
+    assert "7 'fastlook': `python ddqn_speed.py --look-ahead-m 0.3 --decision-steps 10`" in table
     data = json.loads((out / "table4.json").read_text())
     breakdown = (out / "breakdown.md").read_text()
     for name, text in (("table4.md", table), ("breakdown.md", breakdown)):
         tables = [block.splitlines() for block in text.split("\n\n") if block.startswith("|")]
         assert len(tables) == (1 if name == "table4.md" or "No method fell." in text else 2), name
         for rows in tables:  # each row has its table's header's cells
-            assert len(rows) == 6, name
+            assert len(rows) == 7, name
             assert {line.count("|") for line in rows} == {rows[0].count("|")}, name
     if "No method fell." not in breakdown:  # the falls-by-tile table's totals: the methods' falls
         totals = {line.split("|")[1].strip(): line.split("|")[-2].strip()
                   for line in breakdown.split("\n\n")[-1].splitlines()[2:]}
-        assert totals == {m: str(data["methods"][m]["falls"]) for m in ("1", "4", "5", "6")}
-        for m in ("1", "4", "5", "6"):
+        assert totals == {m: str(data["methods"][m]["falls"]) for m in ("1", "4", "5", "6", "7")}
+        for m in ("1", "4", "5", "6", "7"):
             by_tile = data["methods"][m]["falls_by_tile"].values()
             assert len(data["methods"][m]["fall_list"]) == sum(c["falls"] for c in by_tile)
             assert sum(c["falls"] for c in by_tile) <= data["methods"][m]["falls"]
@@ -277,12 +359,14 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     assert (meta["engine"]["solver_iterations"], meta["engine"]["ls_iterations"]) == (1, 5)
     assert "Physics: MuJoCo MJX" in table.splitlines()[0] and "1 solver iteration," in table
     assert "Physics: MuJoCo MJX" in breakdown.splitlines()[0]
-    assert meta["selector_trained_over_these_experts"] == {"single": True, "four": True}
+    assert meta["selector_trained_over_these_experts"] == {"single": True, "four": True,
+                                                           "fastlook": True}
+    assert meta["variants"] == ["fastlook"] and meta["methods"] == [1, 4, 5, 6, 7]
     assert meta["command"].startswith("python evaluate.py --seeds 1000 1001")
     assert meta["checkpoints"]["expert 0.5"] == evaluate.file_sha256(
         root / "experts" / "0.5" / "policy.msgpack")
     assert "trained over other expert files" not in run.stdout + table
-    for m in ("1", "4", "5", "6"):
+    for m in ("1", "4", "5", "6", "7"):
         r = data["methods"][m]
         assert r["routes"] == 2 and len(r["per_map_m"]) == 2
         assert np.isfinite(r["mean_m"]) and 0 <= r["falls"] <= 2
@@ -297,6 +381,71 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     assert sorted(p.name for p in out.glob("*.png")) == ["figure4.png", "figure5.png", "table4.png"]
     for png in out.glob("*.png"):
         assert png.stat().st_size > 5000, png
+
+
+def test_paired_lead_is_over_map_seed_pairs():
+    base = np.zeros((2, 3, 4))  # [seeds, maps, routes]
+    dist = base + np.arange(6, dtype=float).reshape(2, 3, 1)  # pair means 0..5
+    dist[0, 0] = [4.0, -4.0, 0.0, 0.0]  # routes of a pair average out first
+    mean, se, pairs = evaluate.paired_lead(dist, base)
+    assert pairs == 6 and mean == pytest.approx(2.5)
+    assert se == pytest.approx(np.std(np.arange(6), ddof=1) / np.sqrt(6))
+
+
+def test_command_by_type_counts_the_walking_steps_on_each_tile_type():
+    t = T.make_terrain(evaluate.eval_env_config().terrain)
+    size = t.tile_size
+    centre = lambda i, j: [(i + 0.5) * size, (j + 0.5) * size]  # noqa: E731
+    # one map, methods 6 (robot 0) and 7 (robot 1), three steps: robot 1 falls after its first
+    xy = np.array([[centre(0, 0), centre(1, 0)], [centre(0, 1), centre(1, 0)],
+                   [[-5.0, -5.0], centre(1, 0)]])[:, None]  # [T, 1, R, 2]
+    command = np.array([[3.5, 0.5], [1.5, 2.5], [1.5, 2.5]])[:, None]
+    alive = np.array([[True, False], [True, False], [True, False]])[:, None]
+    plan = evaluate.make_plan((6, 7), 1, ("v",))
+    counts = evaluate.command_by_type(plan, (6, 7), [t], xy, command, alive)
+    want6 = np.zeros((len(T.TERRAIN_TYPES), len(TIERS)), int)
+    want6[t.tile_types[0, 0], 3] += 1
+    want6[t.tile_types[0, 1], 1] += 1
+    want6[T.FLAT, 1] += 1  # off the grid
+    want7 = np.zeros_like(want6)
+    want7[t.tile_types[1, 0], 0] += 1  # only the step it walked
+    np.testing.assert_array_equal(counts[6], want6)
+    np.testing.assert_array_equal(counts[7], want7)
+
+
+def test_ablation_writes_its_tables_and_plot(random_checkpoints, tmp_path, cache_env):
+    root = random_checkpoints
+    out = tmp_path / "results"
+    cmd = [sys.executable, str(ROOT / "evaluate.py"), "--ablation", "--seeds", "1000",
+           "--episodes", "1", "--ablation-seeds", "0", "1", "--chunks", "1", "--out", str(out),
+           "--expert-dir", str(root / "experts"),
+           "--selector-four", str(root / "selectors/four/selector.msgpack"),
+           "--selector-dir", str(root / "selectors"), "--variants", "fastlook"]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900,
+                         env=cache_env())
+    assert run.returncode == 0, run.stderr[-3000:]
+    data = json.loads((out / "ablation" / "ablation.json").read_text())
+    assert data["meta"]["noise_seeds"] == [0, 1]
+    assert set(data["settings"]) == {"default", "full"}
+    assert data["settings"]["full"]["difficulty"] == [1.0, 1.0]
+    for setting in data["settings"].values():
+        rows = setting["methods"]
+        assert list(rows) == ["2", "3", "4", "6", "7"]
+        for m in ("6", "7"):
+            r = rows[m]
+            # one map, one route: the lead is the mean difference of the two seeds' distances
+            assert r["pairs"] == 2
+            assert r["lead_m"] == pytest.approx(r["mean_m"] - rows["4"]["mean_m"], abs=1e-4)
+            assert isinstance(r["target_met"], bool)
+            assert sum(map(sum, r["command_by_type"].values())) > 0
+        for r in rows.values():
+            assert len(r["falls"]) == 2 and all(0 <= f <= 1 for f in r["falls"])
+    text = (out / "ablation" / "ablation.md").read_text()
+    assert "**Default difficulty**" in text and "**Full difficulty**" in text
+    assert "| 7 | 'fastlook' selector |" in text and "| 4 | fixed 3.5 m/s |" in text
+    assert "'fastlook' selector:" in text  # its command-per-terrain table
+    assert (out / "ablation" / "commands.png").stat().st_size > 5000
+    assert not (out / "table4.md").exists()
 
 
 def test_end_to_end_in_plain_mujoco(random_checkpoints, tmp_path):

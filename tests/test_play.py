@@ -1,18 +1,23 @@
 """play.py: a route video of a few frames is written and decodes, the frame timing and the overlay
-are right, the routes run in evaluate.py's env, and --viewer without a display refuses in one
-line."""
+are right, the routes run in evaluate.py's env, the selector decides on its own period and
+observation, and --viewer without a display refuses in one line."""
 
 import dataclasses
 import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
 from conftest import REPO
 
-import play  # noqa: E402  (after conftest: sys.path holds the repository)
+import ddqn_speed  # noqa: E402  (after conftest: sys.path holds the repository)
+import go1_env  # noqa: E402
+import play  # noqa: E402
+import terrain as terrain_lib  # noqa: E402
+from terrain import TIERS  # noqa: E402
 
 
 @pytest.mark.filterwarnings("ignore:os.fork")  # subprocess.run forks and execs at once
@@ -83,6 +88,41 @@ def test_env_is_evaluations():
     want = dataclasses.replace(want, episode_length_s=4.0,
                                terrain=dataclasses.replace(want.terrain, seed=1003))
     assert play.env_config(args) == want and want.randomize == "off"
+
+
+def test_rollout_decides_on_the_selectors_period_and_observation():
+    """A selector that decides every 10 policy steps (not the default 20) on the experts'
+    observation and an 18-point look-ahead scan, its Q linear in the scan alone: over 1 s the
+    dual layer's command holds between decisions, and each decision is the greedy command of Q on
+    ddqn_speed.selector_obs of the state at that step; on route 1's stepping stones it changes."""
+    args = play.parse_args(["--seconds", "1"])
+    cfg = play.env_config(args)
+    terrain = terrain_lib.make_terrain(cfg.terrain)
+    env = go1_env.Go1Env(cfg, terrain)
+    params = env.make_params(terrain)
+    experts, actor_hidden, shipped = play.load_policies(args)
+    points = ddqn_speed.look_ahead_points(1.2, 0.2, (-0.15, 0.0, 0.15))
+    size = go1_env.OBS_SIZE + len(points)
+    kernel = np.zeros((size, len(TIERS)), np.float32)
+    kernel[go1_env.OBS_SIZE:] = np.random.default_rng(2).normal(size=(len(points), len(TIERS)))
+    sel = dataclasses.replace(
+        shipped, params={"Dense_0": {"kernel": kernel, "bias": np.zeros(len(TIERS), np.float32)}},
+        normalizer=ddqn_speed.normalizer_init(size), q_hidden=(), look_ahead=points,
+        decision_steps=10)
+    rollout = play.make_rollout(env, actor_hidden, sel, TIERS.index(3.5))
+    state = play.start_states(env, params, 1, args.noise_seed)
+    trace = jax.device_get(rollout(params, experts, sel.params, sel.normalizer, state))
+    choice = trace["choice"][:, 0]
+    assert choice.shape == (50,)  # 5 decisions of 10 steps, not 3 of 20
+    before = np.concatenate([np.asarray(state.data.qpos)[None], trace["qpos"][:-1]])  # [50, 2, 19]
+    want = [int(np.argmax(ddqn_speed.q_values((), sel.params, sel.normalizer,
+                                              ddqn_speed.selector_obs(
+                                                  env, points, params, np.zeros(go1_env.OBS_SIZE),
+                                                  before[t, 0]))))
+            for t in range(0, 50, 10)]
+    assert np.array_equal(choice, np.repeat(want, 10)), (choice, want)
+    assert len(set(want)) > 1, want  # the scan, not a constant, decides
+    assert (trace["choice"][:, 1] == TIERS.index(3.5)).all()
 
 
 def test_viewer_without_display_exits_2(monkeypatch, capsys, tmp_path):
