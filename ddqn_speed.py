@@ -1374,8 +1374,9 @@ def export_onnx(selector_path, export_dir) -> Path:
         "observation": "the experts' observation (expert_<speed>.json) at the decision, before "
                        "the chosen command is written into it, then the look-ahead scan",
         "look_ahead": {"points": sel.look_ahead.tolist(), "offset": 0.5, "clip": 1.0,
-                       "scale": go1_env.OBS_SCALES["height"], "formula": "scale * clip(trunk z - offset - ground height "
-                       "at each point (x ahead, y left, trunk yaw frame), +-clip), no noise"},
+                       "scale": go1_env.OBS_SCALES["height"],
+                       "formula": "scale * clip(trunk z - offset - ground height at each point "
+                                  "(x ahead, y left, trunk yaw frame), +-clip), no noise"},
         "trained_over": sel.trained_over,
         "source": {"file": str(selector_path), "sha256": file_sha256(selector_path)},
         "meta": sel.meta,

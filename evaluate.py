@@ -3,6 +3,7 @@ and the report of one expert.
 
     python evaluate.py                                   # Table 4 on 10 unseen maps x 7 routes
     python evaluate.py --expert assets/experts/3.5/policy.msgpack   # one expert's report
+    python evaluate.py --ablation --variants look fast   # selectors against the fixed commands
 
 The paper (Zhang et al., Appl. Sci. 14(19):8697, 2024, §3, Table 4) compares the distance the Go1
 walks forward in 10 s under six control methods:
@@ -20,6 +21,13 @@ joint speeds on flat ground, falls on its own training terrain by curriculum lev
 handover start (the trunk already moving at 3.5 m/s) and falls of the hardest randomised robot
 ('edges'), all with exact observations and the deterministic policy.
 
+Selectors beyond the paper's (ddqn_speed.py's look-ahead scan, decision period and fall penalty)
+join as methods 7, 8, ... with --variants, each a dual layer over the four experts. --ablation runs
+the selectors and the fixed 1.5 / 2.5 / 3.5 m/s commands over several noise seeds at the default
+and at full difficulty: each selector's lead over the fixed 3.5 m/s command, with its standard
+error over (map, seed) pairs, its falls, its command per terrain type, and the command along one
+route (commands.png).
+
 Two physics engines run every number: MJX (`--engine mjx`, the default), the experts' training
 physics with its single solver iteration, and plain MuJoCo (`--engine mujoco`, `MujocoEngine`):
 `mujoco.mj_step` in C on the same model and maps with a converged solver, as a deployment
@@ -33,8 +41,9 @@ Outputs under --out (by default results/, and results/mujoco/ for the plain-MuJo
 table4.md, table4.json, table4.png (ours beside the paper), breakdown.md (distance and falls per
 terrain type and per tile class), figure4.png (training curves from the log.csv files beside the
 checkpoints), figure5.png (rendered frames when an offscreen OpenGL is available, and speed and
-command along that route), speed_tracking.md/.json (--track-speed). Each table's header and json
-name the engine and its solver settings.
+command along that route), speed_tracking.md/.json (--track-speed); ablation/ablation.md,
+ablation.json and commands.png (--ablation). Each table's header and json name the engine and its
+solver settings.
 """
 
 from __future__ import annotations
@@ -124,7 +133,8 @@ class Args:
     ablation: bool = False
     """Instead of Table 4: the selectors (method 6 and --variants) against the fixed commands
     (methods 2-4) over --ablation-seeds noise seeds at the default and at full difficulty, into
-    <out>/ablation/ (ablation.md / .json, commands.png)."""
+    <out>/ablation/ (ablation.md / .json, commands.png); --methods, --noise-seed and
+    --difficulty do not apply."""
     ablation_seeds: tuple[int, ...] = (0, 1, 2)
     """Noise seeds of --ablation."""
     figures: bool = True
@@ -1217,10 +1227,12 @@ def ablation(args: Args) -> dict:
     (out / "ablation.md").write_text(text)
     (out / "ablation.json").write_text(json.dumps({"meta": meta, "settings": found}, indent=1))
     if args.figures:
+        # the route where the best selector gains most over the paper's (over the fixed 3.5 m/s
+        # command, if the paper's is the best)
         plan = shown["plan"]
-        r6, rb = (np.flatnonzero(plan.method == m) for m in (6, best))
-        gap = np.abs(shown["dist"][:, rb] - shown["dist"][:, r6])  # [maps, routes]
-        k, r = np.unravel_index(np.argmax(gap), gap.shape)
+        r6, rb = (np.flatnonzero(plan.method == m) for m in (6 if best != 6 else 4, best))
+        gain = shown["dist"][:, rb] - shown["dist"][:, r6]  # [maps, routes]
+        k, r = np.unravel_index(np.argmax(gain), gain.shape)
         routes = {}
         for m in dict.fromkeys((6, best)):
             robot = int(np.flatnonzero((plan.method == m) & (plan.route == plan.route[r6][r]))[0])
@@ -1261,7 +1273,7 @@ def ablation_text(found: dict, meta: dict, label: dict, best: int) -> str:
             lines.append(f"| {m} | {control} | {r['mean_m']:.1f} | {lead} | "
                          f"{r['falls_per_seed']:.1f} / {meta['maps'] * meta['routes_per_map']} | "
                          f"{target} |")
-    lines += ["", f"Best at full difficulty: {label[best]}.", "",
+    lines += ["", f"Best at full difficulty: {label[best]} selector.", "",
               "Commanded speed per terrain type at full difficulty: share of walking time at "
               "each command, over all seeds (the tile under the trunk; commands.png shows one "
               "route)."]
@@ -1271,10 +1283,10 @@ def ablation_text(found: dict, meta: dict, label: dict, best: int) -> str:
             lines += ["", f"{label[m]} selector:", "",
                       *md_head("Terrain type", *(f"{s} m/s" for s in TIERS),
                                "Mean command (m/s)"), *command_table(counts)]
-    trained = {n: c for n, c in meta["selectors_trained_by"].items()}
-    lines += ["", "Selectors trained by: " + "; ".join(f"'{n}': `{c}`" for n, c in
-                                                       trained.items()) + ".",
-              f"Command: `{meta['command']}`; commit {meta['commit']}; {meta['device']}; "
+    if meta["variants"]:
+        lines += ["", "Variants trained by: " + "; ".join(
+            f"'{n}': `{meta['selectors_trained_by'][n]}`" for n in meta["variants"]) + "."]
+    lines += ["", f"Command: `{meta['command']}`; commit {meta['commit']}; {meta['device']}; "
               f"{meta['date']}; {meta['wall_time_s']:.0f} s."]
     return "\n".join(lines) + "\n"
 

@@ -273,35 +273,34 @@ def test_look_ahead_points_lie_ahead_along_the_heading(expert_dir):
 
 
 def test_window_length_fall_penalty_and_next_observation(expert_dir):
-    """--decision-steps sets the window; a fall's decision pays --fall-penalty on top of Eq. 4;
-    next_obs is the selector observation (with its look-ahead) where the window ended."""
-    base = ddqn_speed.Args(expert_dir=str(expert_dir), decision_steps=10, look_ahead_m=0.2)
-    env, params = go1_env.make_env(base.env, seed=0)
+    """--decision-steps sets the window; only a fall's decision pays --fall-penalty (Eq. 4 is in
+    (0, 1]); next_obs is the selector observation (with its look-ahead) where the window ended."""
+    args = ddqn_speed.Args(expert_dir=str(expert_dir), decision_steps=10, look_ahead_m=0.2,
+                           fall_penalty=4.0)
+    env, params = go1_env.make_env(args.env, seed=0)
     experts, hidden, _ = ddqn_speed.load_experts(expert_dir, TIERS)
     rec = RecordingEnv(env)
     state = env.reset(params, jax.random.PRNGKey(1))
     upside_down = state.replace(data=state.data.replace(  # the trunk rolled over: it falls at once
         qpos=state.data.qpos.at[3:7].set(jnp.array([0.0, 1.0, 0.0, 0.0]))))
-    outs = {}
-    for penalty in (0.0, 4.0):
-        args = dataclasses.replace(base, fall_penalty=penalty)
-        for name, start in (("walk", state), ("fall", upside_down)):
-            rec.calls.clear()
-            end, out = jax.jit(lambda p, ex, s: ddqn_speed.decision_window(
-                rec, hidden, p, ex, s, jnp.int32(2), None, args))(params, experts, start)
-            jax.effects_barrier()
-            assert len(rec.calls) == 10
-            outs[name, penalty] = (end, out)
-    for penalty in (0.0, 4.0):
-        end, (reward, next_obs, terminal, ended, _) = outs["walk", penalty]
-        assert float(terminal) == 0.0 and not bool(ended)
-        assert next_obs.shape == (OBS_SIZE + 6,)
-        np.testing.assert_array_equal(next_obs, ddqn_speed.selector_obs(
-            env, base.look_ahead_points, params, end.obs, end.data.qpos))
-    np.testing.assert_array_equal(outs["walk", 0.0][1][0], outs["walk", 4.0][1][0])
-    fall0, fall4 = outs["fall", 0.0][1], outs["fall", 4.0][1]
-    assert float(fall0[2]) == float(fall4[2]) == 1.0  # terminal
-    assert float(fall0[0]) - float(fall4[0]) == pytest.approx(4.0)
+
+    @jax.jit
+    def both(params, experts, walk, fall):
+        run = lambda s: ddqn_speed.decision_window(  # noqa: E731
+            rec, hidden, params, experts, s, jnp.int32(2), None, args)
+        return run(walk), run(fall)
+
+    (end, walked), (_, fell) = both(params, experts, state, upside_down)
+    jax.effects_barrier()
+    assert len(rec.calls) == 2 * 10
+    reward, next_obs, terminal, ended, _ = walked
+    assert 0.0 < float(reward) <= 1.0 and float(terminal) == 0.0 and not bool(ended)
+    assert next_obs.shape == (OBS_SIZE + 6,)
+    np.testing.assert_array_equal(next_obs, ddqn_speed.selector_obs(
+        env, args.look_ahead_points, params, end.obs, end.data.qpos))
+    reward, _, terminal, ended, _ = fell
+    assert float(terminal) == 1.0 and bool(ended)
+    assert -4.0 < float(reward) <= -3.0
 
 
 # -- a tiny training run ------------------------------------------------------------------------

@@ -277,42 +277,37 @@ def rollout_pieces(root, methods, variants=()):
     return env, evaluate.stack_params([one_map]), plan, pol
 
 
-def test_a_look_ahead_selector_decides_on_its_own_observation(random_checkpoints):
-    """Method 7's first command is the argmax of its Q-network on ddqn_speed.selector_obs: the
-    experts' observation and its look-ahead scan."""
-    env, params, plan, pol = rollout_pieces(random_checkpoints, (7,), ("fastlook",))
-    spec = pol.specs["fastlook"]
-    assert spec.look_ahead.shape == (9, 2) and spec.decision_steps == 10 and plan.tick == 10
-    start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 1)
-    walk = start(params)
-    one_map = jax.tree.map(lambda x: x[0], params)
-    obs = jax.vmap(lambda o, q: ddqn_speed.selector_obs(env, spec.look_ahead, one_map, o, q))(
-        walk.state.obs[0], walk.state.data.qpos[0])
-    assert obs.shape == (3, go1_env.OBS_SIZE + 9)
-    sel = pol.sels["fastlook"]
-    want = np.asarray(TIERS)[np.argmax(np.asarray(ddqn_speed.q_values(
-        spec.q_hidden, sel["params"], sel["normalizer"], obs)), axis=-1)]
-    _, trace = chunk(params, pol.experts, pol.sels, walk)
-    np.testing.assert_array_equal(np.asarray(trace["command"])[0, 0], want)
-
-
-def test_each_robot_decides_at_its_own_period(random_checkpoints):
-    """A rule that names a new tier every 10 steps: the 5 Hz variant's robots (method 7) follow
-    it at every tick, the paper's selector (method 6) at every second one."""
+def test_each_selector_decides_on_its_own_observation_and_period(random_checkpoints):
+    """At the first tick every selector decides on its own observation (ddqn_speed.selector_obs:
+    method 7's with its 9 look-ahead points); then a rule that names a new tier every 10 steps is
+    followed by the 5 Hz variant's robots at every tick and by method 6's at every second one."""
     env, params, plan, pol = rollout_pieces(random_checkpoints, (6, 7), ("fastlook",))
+    assert plan.tick == 10 and pol.specs["fastlook"].look_ahead.shape == (9, 2)
 
-    def rule(params, state):  # [maps, R]: tier (steps so far // 10) mod 4
-        return (state.step_count // 10) % len(TIERS)
+    def rule(params, state):  # [maps, R]: none at first, then tier (steps // 10) mod 4
+        return jnp.where(state.step_count < 10, -1, (state.step_count // 10) % len(TIERS))
 
     start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 6,
                                          command_rule=rule)
-    _, trace = chunk(params, pol.experts, pol.sels, start(params))
+    walk = start(params)
+    _, trace = chunk(params, pol.experts, pol.sels, walk)
     command = np.asarray(trace["command"])[:, 0]  # [60 steps, R]
-    t = np.arange(60)
-    np.testing.assert_array_equal(command[:, plan.method == 7],
+    one_map = jax.tree.map(lambda x: x[0], params)
+    for m, name in ((6, "four"), (7, "fastlook")):
+        spec, sel = pol.specs[name], pol.sels[name]
+        obs = jax.vmap(lambda o, q: ddqn_speed.selector_obs(env, spec.look_ahead, one_map, o, q))(
+            walk.state.obs[0], walk.state.data.qpos[0])
+        assert obs.shape == (6, go1_env.OBS_SIZE + len(spec.look_ahead))
+        want = np.asarray(TIERS)[np.argmax(np.asarray(ddqn_speed.q_values(
+            spec.q_hidden, sel["params"], sel["normalizer"], obs)), axis=-1)][plan.method == m]
+        np.testing.assert_array_equal(command[:10, plan.method == m], want[None].repeat(10, 0))
+    t = np.arange(10, 60)
+    np.testing.assert_array_equal(command[10:, plan.method == 7],
                                   np.asarray(TIERS)[(t // 10) % 4][:, None].repeat(3, 1))
-    np.testing.assert_array_equal(command[:, plan.method == 6],
-                                  np.asarray(TIERS)[(t // 20 * 2) % 4][:, None].repeat(3, 1))
+    first = command[:10, plan.method == 6][:1]  # method 6 keeps its first choice until step 20
+    np.testing.assert_array_equal(command[10:20, plan.method == 6], first.repeat(10, 0))
+    np.testing.assert_array_equal(command[20:, plan.method == 6],
+                                  np.asarray(TIERS)[(t[10:] // 20 * 2) % 4][:, None].repeat(3, 1))
 
 
 def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
