@@ -1149,6 +1149,9 @@ def plot_commands(routes: dict, terrain: terrain_lib.Terrain, route: int, seed: 
     x0 = float(routes[next(iter(routes))]["x0"])
     for ax, (label, r) in zip(axes[:, 0], routes.items()):
         draw_tiles(ax, terrain, route, x0, far, 3.9)
+        for edge in np.arange(terrain.tile_types.shape[0] + 1) * terrain.tile_size - x0:
+            if 0 < edge < far:
+                ax.axvline(edge, color="0.5", lw=0.6)
         n = r["end"] + 1
         ax.step(r["x"][:n], r["command"][:n], where="post", color="k", lw=1.4)
         if r["fell"]:
@@ -1228,10 +1231,14 @@ def ablation(args: Args) -> dict:
     (out / "ablation.json").write_text(json.dumps({"meta": meta, "settings": found}, indent=1))
     if args.figures:
         # the route where the best selector gains most over the paper's (over the fixed 3.5 m/s
-        # command, if the paper's is the best)
+        # command, if the paper's is the best), among those where it commands a slower speed
         plan = shown["plan"]
         r6, rb = (np.flatnonzero(plan.method == m) for m in (6 if best != 6 else 4, best))
         gain = shown["dist"][:, rb] - shown["dist"][:, r6]  # [maps, routes]
+        steps = np.arange(shown["command"].shape[0])[:, None, None]
+        walked = steps <= shown["end"][None, :, rb]
+        slower = ((shown["command"][:, :, rb] < TIERS[-1] - 1e-3) & walked).any(axis=0)
+        gain = np.where(slower, gain, gain - 1e3) if slower.any() else gain
         k, r = np.unravel_index(np.argmax(gain), gain.shape)
         routes = {}
         for m in dict.fromkeys((6, best)):
