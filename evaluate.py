@@ -149,8 +149,8 @@ class Args:
     expert_episodes: int = 256
     """Episodes of 10 s per part of an expert's report."""
     chunks: int = 5
-    """The 25 decisions of an episode run in this many compiled calls, with progress between
-    them; must divide 25."""
+    """An episode (25 of the paper's 0.4 s decisions) runs in this many compiled calls, with
+    progress between them; must divide 25."""
     noise_level: float = 1.0
     """Observation noise, in units of the training noise (legged_gym's noise scales): 1 = the
     sensor model every expert trained with; 0 = exact observations."""
