@@ -51,7 +51,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime
-import hashlib
 import io
 import json
 import os
@@ -262,12 +261,6 @@ class Walk:
     ticks: jax.Array  # [] ticks so far
 
 
-def over_maps(fn, robot_axes, map_axes=None):
-    """vmap over the robots of a map (robot_axes), then over maps (map_axes, default all 0)."""
-    return jax.vmap(jax.vmap(fn, robot_axes),
-                    map_axes if map_axes is not None else (0,) * len(robot_axes))
-
-
 def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
                  chunk_ticks: int, noise_seed: int = 0,
                  command_rule: Optional[Callable] = None,
@@ -307,8 +300,8 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
         keys = jax.vmap(lambda m: jax.vmap(lambda r: key_of(m, r))(routes))(jnp.arange(n_maps))
         return jax.vmap(lambda p, k: jax.vmap(one, (None, 0, 0))(p, routes, k))(params, keys)
 
-    type_under = over_maps(env.tile_type_under, (None, 0))
-    set_command = over_maps(env.set_command, (0, 0), (0, 0))
+    type_under = ddqn_speed.over_maps(env.tile_type_under, (None, 0))
+    set_command = ddqn_speed.over_maps(env.set_command, (0, 0), (0, 0))
 
     def decide(params, sels, walk: Walk) -> tuple[Walk, jax.Array]:
         """A tick: the robots whose decision is due take their command (fixed, the selector's or
@@ -341,7 +334,7 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
         return walk.replace(state=new, alive=alive, fell=fell, by_type=by_type), trace
 
     if engine is None:
-        step = over_maps(env.step, (None, 0, 0))
+        step = ddqn_speed.over_maps(env.step, (None, 0, 0))
 
         @jax.jit
         def chunk(params, experts, sels, walk: Walk):
@@ -485,10 +478,10 @@ class MujocoEngine:
         hfield = env.mj_model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
         self.ground = int(np.flatnonzero(hfield)[0])  # the terrain geom
         self.ngeom = env.mj_model.ngeom
-        self.targets = jax.jit(over_maps(env.motor_targets, (0,)))
-        self.torque = jax.jit(over_maps(env.substep_torque, (0, 0, None, 0, 0),
-                                        (0, 0, None, 0, 0)))
-        self.finish = jax.jit(over_maps(self.finish_one, (None, 0, 0, 0, 0, 0, 0)))
+        self.targets = jax.jit(ddqn_speed.over_maps(env.motor_targets, (0,)))
+        self.torque = jax.jit(ddqn_speed.over_maps(env.substep_torque, (0, 0, None, 0, 0),
+                                                   (0, 0, None, 0, 0)))
+        self.finish = jax.jit(ddqn_speed.over_maps(self.finish_one, (None, 0, 0, 0, 0, 0, 0)))
 
     def finish_one(self, params, state, action, qpos, qvel, tau, touching):
         """finish_step of one robot from MuJoCo's physics state: qpos, qvel after the step, tau
@@ -1590,10 +1583,6 @@ def speed_report(args: Args, out: Path) -> None:
 # Main
 # ----------------------------------------------------------------------------------------------
 
-def file_sha256(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def command_line(args: Args) -> str:
     """`python evaluate.py` with the flags whose values differ from the defaults."""
     words = ["python", "evaluate.py"]
@@ -1679,7 +1668,7 @@ def load_policies(args: Args, methods: Sequence[int]) -> Policies:
         s = checked_selector(path, speeds, f"{make} --out-dir {Path(path).parent}")
         pol.sels[name] = {"params": s.params, "normalizer": s.normalizer}
         pol.specs[name] = selector_spec(s)
-        pol.checkpoints[f"selector {name}"] = file_sha256(path)
+        pol.checkpoints[f"selector {name}"] = ddqn_speed.file_sha256(path)
         pol.same_experts[name] = ddqn_speed.same_experts(s.trained_over, files)
         pol.trained_by[name] = s.meta["runs"][0]["command"] if s.meta.get("runs") else "unknown"
     for name, same in pol.same_experts.items():

@@ -87,7 +87,7 @@ def rule_columns(env, terrains):
     rows = np.stack([t.tile_tiers for t in terrains])
     columns = jnp.asarray(np.where((kinds == terrain_lib.STEPPING) & (rows == TIERS.index(0.5)),
                                    TYPES.index(HARD), kinds))
-    type_under = evaluate.over_maps(env.tile_type_under, (None, 0))
+    type_under = ddqn_speed.over_maps(env.tile_type_under, (None, 0))
     return lambda params, xy: type_under(params.replace(tile_types=columns), xy)
 
 

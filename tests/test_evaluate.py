@@ -358,7 +358,7 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
                                                            "fastlook": True}
     assert meta["variants"] == ["fastlook"] and meta["methods"] == [1, 4, 5, 6, 7]
     assert meta["command"].startswith("python evaluate.py --seeds 1000 1001")
-    assert meta["checkpoints"]["expert 0.5"] == evaluate.file_sha256(
+    assert meta["checkpoints"]["expert 0.5"] == ddqn_speed.file_sha256(
         root / "experts" / "0.5" / "policy.msgpack")
     assert "trained over other expert files" not in run.stdout + table
     for m in ("1", "4", "5", "6", "7"):

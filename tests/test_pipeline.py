@@ -1,5 +1,6 @@
 """scripts/train_all.sh: what it refuses before anything starts, and a failing trainer failing the
-call (each test a few seconds: no training step runs).
+call (each test a few seconds: no training step runs); scripts/make_results.sh: its commands are
+ones evaluate.py accepts, and a failing part stops it.
 
 A whole pipeline from nothing to installed files takes minutes even at toy sizes on a CPU (four
 PPO iterations and two selector iterations to compile), so it is a manual check, in docs/gpu.md:
@@ -16,6 +17,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "train_all.sh"
+RESULTS_SCRIPT = REPO / "scripts" / "make_results.sh"
 
 
 def train_all(tmp_path: Path, *argv: str, timeout: float = 120, **variables: str):
@@ -63,3 +65,47 @@ def test_a_failing_trainer_fails_the_call(tmp_path):
     assert (stage, card, names) == ("experts", "cpu", "ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5")
     assert (out / "train_all.csv").read_text() == chunk + "\n"
     assert not (tmp_path / "assets").exists() and not (runs / "experts").exists()
+
+
+def make_results(*argv: str, python: str = sys.executable):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHON": python}
+    return subprocess.run(["bash", str(RESULTS_SCRIPT), *argv], capture_output=True, text=True,
+                          timeout=120, env=env)
+
+
+def test_make_results_lists_commands_evaluate_accepts():
+    import evaluate
+
+    r = make_results("--list")
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    lines = r.stdout.splitlines()
+    assert [line.split(":")[0] for line in lines] == ["table4", "noise0", "full", "mujoco",
+                                                      "ablation"]
+    outs = set()
+    for line in lines:
+        script, *flags = line.split(": python ")[1].split()
+        assert script == "evaluate.py"
+        args = evaluate.parse_args(flags)
+        outs.add((evaluate.out_dir(args), args.ablation))
+    assert len(outs) == 5  # no two parts write the same files
+    assert make_results("--list", "mujoco").stdout.splitlines() == [lines[3]]
+
+
+def test_make_results_refuses_an_unknown_part():
+    r = make_results("table", "mujoco")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == ["error: unknown part 'table'; the parts are: table4 noise0 "
+                                     "full mujoco ablation (and --list)"]
+
+
+def test_make_results_stops_at_a_failing_part(tmp_path):
+    """An interpreter that fails evaluate.py: the first part fails, nothing after it runs."""
+    fake = tmp_path / "python"
+    fake.write_text(f'#!/usr/bin/env bash\n[ "$1" = evaluate.py ] && {{ echo "ran $*" >> '
+                    f'{tmp_path}/calls; exit 3; }}\nexec {sys.executable} "$@"\n')
+    fake.chmod(0o755)
+    r = make_results("noise0", "full", python=str(fake))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "error: part noise0 failed (exit 3)" in r.stderr
+    assert (tmp_path / "calls").read_text().splitlines() == [
+        "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"]
