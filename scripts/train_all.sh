@@ -176,7 +176,9 @@ train() {  # $1 stage, then its runs: side by side for one chunk, the GPU's memo
   done
   for r in "$@"; do
     wait "${pid[$r]}"; rc=$?
-    if [ $rc -ne 0 ]; then
+    if [ $rc -eq 143 ]; then  # the chunk's SIGTERM came before the trainer could catch it
+      echo "stopped by the end of the chunk while starting up: nothing written" >> "$RUNS/$r/train.log"
+    elif [ $rc -ne 0 ]; then
       failed=1
       what="exited with status $rc"; [ $rc -eq 137 ] && what="did not stop within 30 s of SIGTERM"
       echo "error: $r $what: see $RUNS/$r/train.log" >&2
@@ -184,7 +186,17 @@ train() {  # $1 stage, then its runs: side by side for one chunk, the GPU's memo
     fi
   done
   echo "$(date -u +%FT%TZ),$stage,$((SECONDS - t0)),$card,$*" >> "$RUNS/train_all.csv"
-  for r in "$@"; do grep -E '^(done|stopped)' "$RUNS/$r/train.log" | tail -n 1 | sed "s/^/$r: /"; done
+  local stalled=""
+  for r in "$@"; do
+    grep -E '^(done|stopped)' "$RUNS/$r/train.log" | tail -n 1 | sed "s/^/$r: /"
+    # this chunk's part of the log (after its === line) without a progress line: no iteration ended
+    awk '/^=== /{part=""} {part = part $0 "\n"} END {printf "%s", part}' "$RUNS/$r/train.log" \
+      | grep -q '^it ' || stalled+=" $r"
+  done
+  if [ $failed -eq 0 ] && [ -n "$stalled" ]; then
+    echo "warning: no iteration ended in this chunk of $chunk s for$stalled: the first compile" \
+         "took longer, and a compile stopped midway is not cached; call again with a longer chunk" >&2
+  fi
   if [ $failed -eq 1 ]; then pack "$@"; exit 1; fi
 }
 

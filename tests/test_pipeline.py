@@ -109,3 +109,20 @@ def test_make_results_stops_at_a_failing_part(tmp_path):
     assert "error: part noise0 failed (exit 3)" in r.stderr
     assert (tmp_path / "calls").read_text().splitlines() == [
         "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"]
+
+
+def test_a_chunk_shorter_than_the_compile_is_named(tmp_path):
+    """Forty seconds are too few to compile even a tiny expert's iteration on 2 cores: every run is
+    stopped before its first iteration ends, the call asks for another (exit 3) and warns that
+    the chunk is too short."""
+    tiny = ("--num-envs 16 --num-steps 8 --num-minibatches 2 --actor-hidden 32 32 "
+            "--critic-hidden 32 32 --total-timesteps 51200 --allow-cpu")
+    r = train_all(tmp_path, "40", EXPERT_ARGS=tiny, timeout=300)
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert r.stderr.splitlines() == [
+        "warning: no iteration ended in this chunk of 40 s for ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5: "
+        "the first compile took longer, and a compile stopped midway is not cached; call again "
+        "with a longer chunk"]
+    for speed in (0.5, 1.5, 2.5, 3.5):
+        log = (tmp_path / "runs" / f"ppo_{speed}" / "train.log").read_text()
+        assert "\nit " not in log and "\nstopped " in log
