@@ -13,8 +13,9 @@
 # --list prints the commands and runs nothing. The parts run one after another; each writes its
 # own files when it ends, so a part that fails leaves the others' files as they are: the script
 # stops there (exit 1, naming the part) and `scripts/make_results.sh PART ...` runs the rest.
-# Each table's json records its command, commit, date, device and wall time. On a 2-core CPU the
-# five parts take about 40 minutes, most of it the ablation's 6 x 70 routes per selector.
+# Each table's json records its command, commit, date, device and wall time. On a 2-core CPU
+# (2026-12-21) the five parts took 80 minutes: table4 47 (the four experts' reports), noise0 5,
+# full 4, mujoco 8, ablation 15.
 # Exit status: 0 done; 1 a part failed; 2 bad input (nothing run).
 # Variables: PYTHON, the interpreter (default python3).
 set -uo pipefail
