@@ -177,7 +177,8 @@ train() {  # $1 stage, then its runs: side by side for one chunk, the GPU's memo
   for r in "$@"; do
     wait "${pid[$r]}"; rc=$?
     if [ $rc -eq 143 ]; then  # the chunk's SIGTERM came before the trainer could catch it
-      echo "stopped by the end of the chunk while starting up: nothing written" >> "$RUNS/$r/train.log"
+      echo "stopped by SIGTERM before the trainer could catch it (status 143): nothing written in" \
+           "this chunk" >> "$RUNS/$r/train.log"
     elif [ $rc -ne 0 ]; then
       failed=1
       what="exited with status $rc"; [ $rc -eq 137 ] && what="did not stop within 30 s of SIGTERM"
