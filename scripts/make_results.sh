@@ -25,11 +25,9 @@ ALL="table4 noise0 full mujoco ablation"
 
 list=0; parts=()
 for a in "$@"; do
-  case $a in
-    --list) list=1 ;;
-    table4|noise0|full|mujoco|ablation) parts+=("$a") ;;
-    *) echo "error: unknown part '$a'; the parts are: $ALL (and --list)" >&2; exit 2 ;;
-  esac
+  if [ "$a" = --list ]; then list=1
+  elif [[ $a != *" "* && " $ALL " == *" $a "* ]]; then parts+=("$a")
+  else echo "error: unknown part '$a'; the parts are: $ALL (and --list)" >&2; exit 2; fi
 done
 [ ${#parts[@]} -eq 0 ] && read -ra parts <<< "$ALL"
 
