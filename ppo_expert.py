@@ -59,7 +59,9 @@ from terrain import TerrainError
 # Training length per tier (docs/implementation.md, "How the shipped experts and selectors were
 # made"), together with the ground and handover starts of go1_env.TIER_GROUND / TIER_START_SPEED:
 # `python ppo_expert.py --speed S` with nothing else is the recipe of the shipped expert of tier S.
-TIER_STEPS = {0.5: 100_000_000, 1.5: 100_000_000, 2.5: 100_000_000, 3.5: 100_000_000}
+# The 1.5 m/s expert takes twice the steps: it learns slowest of the four (its terrain curriculum
+# leaves level 0 only after about 80 M steps, and its command curriculum opens past 1 m/s later).
+TIER_STEPS = {0.5: 100_000_000, 1.5: 200_000_000, 2.5: 100_000_000, 3.5: 100_000_000}
 
 
 @dataclass(frozen=True)
