@@ -1670,7 +1670,7 @@ def load_policies(args: Args, methods: Sequence[int]) -> Policies:
         pol.specs[name] = selector_spec(s)
         pol.checkpoints[f"selector {name}"] = ddqn_speed.file_sha256(path)
         pol.same_experts[name] = ddqn_speed.same_experts(s.trained_over, files)
-        pol.trained_by[name] = s.meta["runs"][0]["command"] if s.meta.get("runs") else "unknown"
+        pol.trained_by[name] = s.meta["runs"][0]["command"]
     for name, same in pol.same_experts.items():
         if not same:
             print(f"note: the '{name}' selector was trained over other expert files than those in "

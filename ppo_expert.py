@@ -1027,12 +1027,11 @@ def export_onnx(policy_path, export_dir) -> Path:
     onnx.checker.check_model(model)
 
     cfg = policy.env_config  # the control settings it trained with; the robot's from its Go1Env
-    # the motor model it trained with (EnvConfig's for a policy whose saved config has none)
-    motor = {k: tuple(cfg[k]) if isinstance(cfg[k], list) else cfg[k]
-             for k in ("motor_speed_limits", "full_torque_speed") if k in cfg}
     flat = terrain_lib.TerrainConfig(layout="flat")
     env = go1_env.Go1Env(EnvConfig(tier=policy.tier, terrain=flat, contacts=cfg["contacts"],
-                                   **motor), terrain_lib.make_terrain(flat))
+                                   motor_speed_limits=tuple(cfg["motor_speed_limits"]),
+                                   full_torque_speed=cfg["full_torque_speed"]),
+                         terrain_lib.make_terrain(flat))  # the motor model it trained with
     m, sc = env.mj_model, env.obs_scales
     parts = (  # go1_env.Go1Env.observe's blocks: name, size, scale, what
         ("base_lin_vel", 3, sc["lin_vel"], "trunk linear velocity, trunk frame (m/s)"),

@@ -391,8 +391,17 @@ def test_shipped_expert_is_a_light_policy_file(speed):
     assert not (path.parent / "checkpoint.msgpack").exists()  # critic and optimiser stay out of git
     policy = ppo_expert.load_policy(path, expect_tier=speed)
     assert policy.actor_hidden == (512, 256, 128) and policy.env_config["tier"] == speed
+    # made by the tier's recipe (`python ppo_expert.py --speed S`, resumed in chunks), run to its end
+    recipe = Args(speed=speed)
     meta = policy.meta
-    assert meta["commit"] and meta["env_steps"] > 0 and meta["wall_time_s"] > 0
+    assert len(meta["runs"]) >= 1 and all(r["device"] and r["commit"] for r in meta["runs"])
+    for run in meta["runs"]:
+        args = tyro.cli(Args, args=shlex.split(run["command"])[2:])
+        host = dict(out_dir=None, resume=None, checkpoint_every_s=recipe.checkpoint_every_s)
+        assert dataclasses.replace(args, **host) == recipe, run["command"]
+    assert policy.env_config == json.loads(json.dumps(dataclasses.asdict(recipe.env)))
+    assert meta["iteration"] == recipe.num_iterations and meta["env_steps"] >= ppo_expert.TIER_STEPS[speed]
+    assert meta["wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in meta["runs"]), abs=0.1 * len(meta["runs"]))
     rows = read_log(path.parent / "log.csv")  # the shipped log ends where the policy does
     assert int(rows[-1]["iteration"]) == meta["iteration"] - 1 and int(rows[-1]["env_steps"]) == meta["env_steps"]
     obs = np.random.default_rng(0).normal(size=(3, 235)).astype(np.float32)
