@@ -1,6 +1,6 @@
 """Watch the dual layer walk: route videos side by side with a fixed command, or MuJoCo's viewer.
 
-    python play.py --video                 # runs/play/route4_map1008.mp4 (+ --gif PATH for a GIF)
+    python play.py --video                 # runs/play/route4_map1000.mp4 (+ --gif PATH for a GIF)
     python play.py --viewer                # interactive: Up/Down change the speed, Home: selector
 
 --video rolls each evaluation route out in MJX the way evaluate.py does (the paper's Table 4
@@ -59,7 +59,7 @@ class Args:
     the selector chooses again, End back to the start (the viewer's own keys keep their use)."""
     routes: tuple[int, ...] = (4,)
     """Routes: the tile row (0-6) of the start on the map's first column, as in evaluate.py."""
-    map_seed: int = 1008
+    map_seed: int = 1000
     """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). The default
     route is Figure 5's: in `python evaluate.py`'s Table 4 run with the shipped policies the
     fixed 3.5 m/s command fell there and the dual layer did not (results/table4.json lists every

@@ -242,14 +242,16 @@ def random_checkpoints(tmp_path_factory):
         params = actor.init(jax.random.PRNGKey(0), jnp.zeros(go1_env.OBS_SIZE))["params"]
         ppo_expert.save_policy(root / "experts" / f"{s}" / "policy.msgpack", s, args.actor_hidden,
                                params, ppo_expert.normalizer_init(),
-                               json.dumps(dataclasses.asdict(args)), {"command": "test"})
+                               json.dumps(dataclasses.asdict(args)),
+                               {"runs": [{"command": f"python ppo_expert.py --speed {s}"}]})
     for kind, speeds in (("four", TIERS), ("single", (2.5,))):
         args = ddqn_speed.Args(experts=kind, expert_dir=str(root / "experts"), q_hidden=(16,))
         _, _, files = ddqn_speed.load_experts(args.expert_dir, speeds)
         q = ddqn_speed.QNetwork(args.q_hidden).init(jax.random.PRNGKey(1),
                                                     jnp.zeros(go1_env.OBS_SIZE))["params"]
         ddqn_speed.save_selector(root / "selectors" / kind / "selector.msgpack", args, q,
-                                 ddqn_speed.normalizer_init(), files, {"command": "test"})
+                                 ddqn_speed.normalizer_init(), files,
+                                 {"runs": [{"command": ddqn_speed.command_line(args)}]})
     # a variant over the four experts: its own 0.3 m look-ahead scan (9 points), 5 Hz
     args = ddqn_speed.Args(expert_dir=str(root / "experts"), q_hidden=(16,), look_ahead_m=0.3,
                            decision_steps=10)
