@@ -94,8 +94,8 @@ def test_rollout_decides_on_the_selectors_period_and_observation():
     """A selector that decides every 10 policy steps (not the default 20) on the experts'
     observation and an 18-point look-ahead scan, its Q linear in the scan alone: over 1 s the
     dual layer's command holds between decisions, and each decision is the greedy command of Q on
-    ddqn_speed.selector_obs of the state at that step; on route 1's stepping stones it changes."""
-    args = play.parse_args(["--seconds", "1"])
+    ddqn_speed.selector_obs of the state at that step; on map 1008's stepping stones it changes."""
+    args = play.parse_args(["--seconds", "1", "--map-seed", "1008"])
     cfg = play.env_config(args)
     terrain = terrain_lib.make_terrain(cfg.terrain)
     env = go1_env.Go1Env(cfg, terrain)
