@@ -24,6 +24,9 @@
 #   EXPERT_ARGS    flags added to every expert's command line, SELECTOR_ARGS to every selector's,
 #                  e.g. small sizes and --allow-cpu to try the pipeline on a CPU; pass the same
 #                  ones on every call (a resume takes its settings from the command line)
+#   VARIANTS       the selector variants stage 3 trains and installs, names of
+#                  ddqn_speed.SELECTOR_VARIANTS separated by spaces (default: all of them), e.g.
+#                  VARIANTS="all look" to spend a short GPU budget on two
 #   PYTHON         the interpreter (default python3)
 #   OUT            with it set, the light files of each run of the stage this call trained
 #                  (checkpoint.msgpack, its policy.msgpack or selector.msgpack, log.csv, curve.png,
@@ -121,7 +124,17 @@ declare -A cmd variant_flags
 expert_runs=$(printf 'ppo_%s ' $SPEEDS); selector_runs="ddqn_four ddqn_single"
 variants=$(helper variants) || exit 1
 while read -r name flags; do variant_flags[$name]=$flags; done <<< "$variants"
-variant_names=$(echo "$variants" | awk '{print $1}'); variant_runs=$(printf 'ddqn_%s ' $variant_names)
+variant_names=$(echo "$variants" | awk '{print $1}')
+if [ -n "${VARIANTS:-}" ]; then
+  for v in $VARIANTS; do
+    if ! grep -qx -- "$v" <<< "$variant_names"; then
+      echo "error: VARIANTS names '$v'; the variants are:" $variant_names >&2
+      exit 2
+    fi
+  done
+  variant_names=$(printf '%s\n' $VARIANTS | awk '!seen[$0]++')
+fi
+variant_runs=$(printf 'ddqn_%s ' $variant_names)
 expert_dir=$RUNS/experts
 commands() {  # each run's command line as it stands: resume or start
   local s v

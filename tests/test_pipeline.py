@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+import ddqn_speed
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "train_all.sh"
 RESULTS_SCRIPT = REPO / "scripts" / "make_results.sh"
@@ -43,6 +45,14 @@ def test_a_flag_a_trainer_refuses_stops_the_call_before_anything_starts(tmp_path
     assert r.stderr.splitlines() == ["error: --num-envs 0 must lie in [1, 1048576]"]
     assert "Traceback" not in r.stdout + r.stderr and "experts:" not in r.stdout
     assert list(tmp_path.iterdir()) == []  # no run folder, no log
+
+
+def test_an_unknown_variant_is_refused_before_anything_starts(tmp_path):
+    r = train_all(tmp_path, "60", VARIANTS="look slow")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == ["error: VARIANTS names 'slow'; the variants are: "
+                                     + " ".join(ddqn_speed.SELECTOR_VARIANTS)]
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_failing_trainer_fails_the_call(tmp_path):
