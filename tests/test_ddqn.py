@@ -407,9 +407,10 @@ def test_selector_file_alone_gives_identical_q_values(ddqn_run, expert_dir, tmp_
     assert got.shape == (12, 4)
     np.testing.assert_array_equal(got, want)
     assert float(jnp.std(got)) > 0
-    jitted = jax.jit(ddqn_speed.q_values, static_argnums=0)  # fused: the last bits may differ
+    # fused: the last bits may differ, by float32 rounding of sums of terms of order 1
+    jitted = jax.jit(ddqn_speed.q_values, static_argnums=0)
     np.testing.assert_allclose(jitted(sel.q_hidden, sel.params, sel.normalizer, jnp.asarray(obs)),
-                               want, rtol=1e-5, atol=1e-6)
+                               want, rtol=1e-5, atol=1e-5)
 
 
 def test_wrong_or_corrupt_selector_files_are_refused(ddqn_run, expert_dir, tmp_path):
