@@ -14,6 +14,7 @@ these experts. Same maps, routes, noise, rollout and distance measure as `evalua
 
     python scripts/rule_commands.py                 # the 10 evaluation maps, 7 routes each
     python scripts/rule_commands.py --seeds 1000 --routes 1
+    python scripts/rule_commands.py --difficulty 1 1 --ahead 1.5   # every tile at full height
 """
 
 from __future__ import annotations
@@ -71,11 +72,15 @@ class Args:
     """How far ahead of the robot (m) the rule also looks at the tile type."""
     noise_level: float = 1.0
     """Observation noise in units of the training noise, as in evaluate.py."""
+    difficulty: tuple[float, float] = (0.0, 1.0)
+    """Range of the tiles' difficulty, as evaluate.py's --difficulty: (0, 1) the paper's test
+    tiles, (1, 1) every tile at its Table 2 row's full heights."""
     expert_dir: str = "assets/experts"
     """Folder with <speed>/policy.msgpack for the four experts."""
 
     RANGES: ClassVar[dict] = dict(seeds=(min(terrain_lib.EVAL_SEEDS), 2**31 - 1), routes=(1, 7),
-                                  ahead=(0.0, 8.0), noise_level=(0.0, 10.0))
+                                  ahead=(0.0, 8.0), noise_level=(0.0, 10.0),
+                                  difficulty=(0.0, 1.0))
 
 
 def rule_columns(env, terrains):
@@ -93,7 +98,7 @@ def rule_columns(env, terrains):
 
 def run(args: Args) -> dict:
     experts, actor_hidden, _ = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    cfg = evaluate.eval_env_config(args.noise_level)
+    cfg = evaluate.eval_env_config(args.noise_level, args.difficulty)
     env, params, terrains = evaluate.eval_maps(cfg, args.seeds)
     # one robot per (rule, route); no fixed command and no selector: the rule's tier sets the
     # command and so the expert, as in method 6, except for the ONE_EXPERT rules
@@ -111,8 +116,8 @@ def run(args: Args) -> dict:
         ahead = column_under(params, xy + jnp.array([args.ahead, 0.0]))
         return jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
 
-    print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes, "
-          f"{jax.devices()[0].platform}", flush=True)
+    print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes"
+          f"{evaluate.difficulty_text(args.difficulty)}, {jax.devices()[0].platform}", flush=True)
     t = time.time()
     walk, trace = evaluate.run_rollout(env, plan, params, experts, actor_hidden, {}, {}, chunks=5,
                                        command_rule=command_rule)
@@ -141,6 +146,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
         go1_env.check_ranges(args)
         if not args.seeds:
             raise EnvError("--seeds needs at least one value")
+        lo, hi = args.difficulty
+        if lo > hi:
+            raise EnvError(f"--difficulty {lo:g} {hi:g}: low must not exceed high")
     except EnvError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)

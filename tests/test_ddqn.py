@@ -618,17 +618,27 @@ def test_second_signal_exits_at_once(expert_dir, tmp_path, cache_env):
 def test_shipped_selectors_are_the_recipes_over_the_shipped_experts():
     """assets/selectors: each selector.msgpack loads alone, was trained over the very expert files
     shipped in assets/experts, and its saved Args are its kind's recipe (`python ddqn_speed.py`,
-    `python ddqn_speed.py --experts single`), host settings aside, run to its end."""
+    `python ddqn_speed.py --experts single`; a variant folder's: `python ddqn_speed.py` with its
+    SELECTOR_VARIANTS flags), host settings aside, run to its end."""
     _, _, files = ddqn_speed.load_experts(REPO / "assets" / "experts", TIERS)
     plain = lambda d: {k: v for k, v in d.items() if k not in ddqn_speed.HOST_FIELDS}  # noqa: E731
-    for name in ("four", "single"):
-        recipe = ddqn_speed.recipe(name)
+    folders = sorted(p.name for p in (REPO / "assets" / "selectors").iterdir() if p.is_dir())
+    assert set(folders) <= {"four", "single", *ddqn_speed.SELECTOR_VARIANTS}, folders
+    assert {"four", "single"} <= set(folders)
+    for name in folders:
+        if name in ddqn_speed.SELECTOR_VARIANTS:
+            recipe = dataclasses.replace(
+                ddqn_speed.parse_args(list(ddqn_speed.SELECTOR_VARIANTS[name])), out_dir=None)
+        else:
+            recipe = ddqn_speed.recipe(name)
         path = REPO / "assets" / "selectors" / name / "selector.msgpack"
         sel = ddqn_speed.load_selector(path)
         assert sel.speeds == recipe.speeds and ddqn_speed.same_experts(sel.trained_over, files)
         saved = json.loads(ddqn_speed.read_blob(path)["args"])
         assert plain(saved) == plain(json.loads(json.dumps(dataclasses.asdict(recipe)))), name
-        assert (sel.meta["iteration"], sel.meta["env_steps"]) == (40, 81_920_000)
+        assert sel.meta["iteration"] == recipe.iterations == 40, name
+        if name in ("four", "single"):
+            assert sel.meta["env_steps"] == 81_920_000
         assert all(r["device"] and r["commit"] for r in sel.meta["runs"])
     assert ddqn_speed.Args().run_dir == Path("runs/ddqn_four")  # never under assets/
 

@@ -711,7 +711,8 @@ def _rule_commands():
     return rule_commands
 
 
-@pytest.mark.parametrize("argv", [["--routes", "8"], ["--seeds", "3"], ["--ahead", "-1"]])
+@pytest.mark.parametrize("argv", [["--routes", "8"], ["--seeds", "3"], ["--ahead", "-1"],
+                                  ["--difficulty", "0", "1.5"], ["--difficulty", "1", "0.5"]])
 def test_rule_commands_refuses_bad_input(argv, capsys):
     with pytest.raises(SystemExit) as e:
         _rule_commands().parse_args(argv)
