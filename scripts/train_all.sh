@@ -9,6 +9,7 @@
 #      side by side into runs/ddqn_<name>, installs each into assets/selectors/<name>/ and prints
 #      a table of each run's env steps, wall time and cards.
 #   usage: scripts/train_all.sh [CHUNK_S]      (seconds of training per call, 10..540, default 540)
+#          SHIPPED_EXPERTS=1 scripts/train_all.sh [CHUNK_S]   (step 3 alone: see SHIPPED_EXPERTS)
 # Each call trains the first unfinished stage for at most CHUNK_S seconds: each of its runs that
 # has not reached its end resumes its checkpoint.msgpack (or starts), and is stopped with SIGTERM
 # when the chunk ends (the trainers checkpoint within seconds); a finished run is skipped. Call it
@@ -27,6 +28,8 @@
 #   VARIANTS       the selector variants stage 3 trains and installs, names of
 #                  ddqn_speed.SELECTOR_VARIANTS separated by spaces (default: all of them), e.g.
 #                  VARIANTS="all look" to spend a short GPU budget on two
+#   SHIPPED_EXPERTS  1: train stage 3 only, the variants over the experts installed in
+#                  $INSTALL/experts/ (the shipped ones), and install only the variants (default 0)
 #   PYTHON         the interpreter (default python3)
 #   OUT            with it set, the light files of each run of the stage this call trained
 #                  (checkpoint.msgpack, its policy.msgpack or selector.msgpack, log.csv, curve.png,
@@ -45,6 +48,21 @@ fi
 RUNS=${RUNS:-runs}; INSTALL=${INSTALL:-assets}; PYTHON=${PYTHON:-python3}
 EXPERT_ARGS=${EXPERT_ARGS:-}; SELECTOR_ARGS=${SELECTOR_ARGS:-}; OUT=${OUT:-}
 SPEEDS="0.5 1.5 2.5 3.5"
+shipped=${SHIPPED_EXPERTS:-0}
+if [ "$shipped" != 0 ] && [ "$shipped" != 1 ]; then
+  echo "error: SHIPPED_EXPERTS $shipped must be 0 or 1" >&2
+  exit 2
+fi
+if [ "$shipped" = 1 ]; then
+  for s in $SPEEDS; do
+    if [ ! -f "$INSTALL/experts/$s/policy.msgpack" ]; then
+      echo "error: SHIPPED_EXPERTS=1 trains the variants over" \
+           "$INSTALL/experts/<S>/policy.msgpack, and $INSTALL/experts/$s/policy.msgpack is" \
+           "missing" >&2
+      exit 2
+    fi
+  done
+fi
 export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
        JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache PYTHONUNBUFFERED=1
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
@@ -233,27 +251,33 @@ install() {
   echo "installed the experts into $INSTALL/experts/ and the selectors into $INSTALL/selectors/"
 }
 
-experts_left=$(todo $expert_runs) || exit $?
-if [ -n "$experts_left" ]; then
-  train experts $experts_left
-  pack $expert_runs
-  left=$(todo $expert_runs) || exit $?
-  if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"
-  else echo "the experts are done; the next call trains the selectors"; fi
-  exit 3
-fi
-for s in $SPEEDS; do
-  mkdir -p "$expert_dir/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$expert_dir/$s/" || exit 1
-done
-selectors_left=$(todo $selector_runs) || exit $?
-if [ -n "$selectors_left" ]; then
-  train selectors $selectors_left
-  pack $selector_runs
-  left=$(todo $selector_runs) || exit $?
-  if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
-  install
-  echo "the selectors are done; the next call trains the variants"
-  exit 3
+if [ "$shipped" = 1 ]; then  # stage 3 only, over the experts installed in $INSTALL/experts
+  for s in $SPEEDS; do
+    mkdir -p "$expert_dir/$s" && cp "$INSTALL/experts/$s/policy.msgpack" "$expert_dir/$s/" || exit 1
+  done
+else
+  experts_left=$(todo $expert_runs) || exit $?
+  if [ -n "$experts_left" ]; then
+    train experts $experts_left
+    pack $expert_runs
+    left=$(todo $expert_runs) || exit $?
+    if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"
+    else echo "the experts are done; the next call trains the selectors"; fi
+    exit 3
+  fi
+  for s in $SPEEDS; do
+    mkdir -p "$expert_dir/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$expert_dir/$s/" || exit 1
+  done
+  selectors_left=$(todo $selector_runs) || exit $?
+  if [ -n "$selectors_left" ]; then
+    train selectors $selectors_left
+    pack $selector_runs
+    left=$(todo $selector_runs) || exit $?
+    if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
+    install
+    echo "the selectors are done; the next call trains the variants"
+    exit 3
+  fi
 fi
 variants_left=$(todo $variant_runs) || exit $?
 if [ -n "$variants_left" ]; then
@@ -262,7 +286,7 @@ if [ -n "$variants_left" ]; then
   left=$(todo $variant_runs) || exit $?
   if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
 fi
-install
+[ "$shipped" = 1 ] || install
 install_selectors $variant_names
 echo "installed the variants into $INSTALL/selectors/<name>/"
 helper table

@@ -8,6 +8,7 @@ PPO iterations and two selector iterations to compile), so it is a manual check,
 """
 
 import os
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -53,6 +54,52 @@ def test_an_unknown_variant_is_refused_before_anything_starts(tmp_path):
     assert r.stderr.splitlines() == ["error: VARIANTS names 'slow'; the variants are: "
                                      + " ".join(ddqn_speed.SELECTOR_VARIANTS)]
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("value", ["2", "yes"])
+def test_shipped_experts_takes_0_or_1(tmp_path, value):
+    r = train_all(tmp_path, "60", SHIPPED_EXPERTS=value)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == [f"error: SHIPPED_EXPERTS {value} must be 0 or 1"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_shipped_experts_needs_the_four_installed_experts(tmp_path):
+    for speed in ("0.5", "1.5", "3.5"):  # the 2.5 m/s one is missing
+        (tmp_path / "assets" / "experts" / speed).mkdir(parents=True)
+        (tmp_path / "assets" / "experts" / speed / "policy.msgpack").write_bytes(b"x")
+    r = train_all(tmp_path, "60", SHIPPED_EXPERTS="1")
+    missing = tmp_path / "assets" / "experts" / "2.5" / "policy.msgpack"
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == [
+        f"error: SHIPPED_EXPERTS=1 trains the variants over {tmp_path / 'assets'}/experts/<S>/"
+        f"policy.msgpack, and {missing} is missing"]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_shipped_experts_trains_the_variants_over_the_installed_experts(tmp_path):
+    """Stage 3 alone: the variants start at once over copies of the installed experts (no expert
+    or selector run), and here each refuses the CPU, so the call fails naming them."""
+    experts = tmp_path / "assets" / "experts"
+    shutil.copytree(REPO / "assets" / "experts", experts)
+    r = train_all(tmp_path, "60", SHIPPED_EXPERTS="1", VARIANTS="look fall")
+    assert r.returncode == 1, r.stdout + r.stderr
+    runs = tmp_path / "runs"
+    assert sorted(p.name for p in runs.iterdir()) == ["ddqn_fall", "ddqn_look", "experts",
+                                                      "train_all.csv"]
+    for speed in ("0.5", "1.5", "2.5", "3.5"):
+        copy = runs / "experts" / speed / "policy.msgpack"
+        assert copy.read_bytes() == (experts / speed / "policy.msgpack").read_bytes()
+    for name in ("look", "fall"):
+        log = runs / f"ddqn_{name}" / "train.log"
+        assert f"error: ddqn_{name} exited with status 2: see {log}" in r.stderr
+        flags = " ".join(ddqn_speed.SELECTOR_VARIANTS[name])
+        assert (f"python ddqn_speed.py {flags} --out-dir {runs / f'ddqn_{name}'} --expert-dir "
+                f"{runs / 'experts'}") in log.read_text()
+    (chunk,) = (runs / "train_all.csv").read_text().splitlines()
+    date, stage, seconds, card, names = chunk.split(",")
+    assert (stage, card, names) == ("variants", "cpu", "ddqn_look ddqn_fall")
+    assert [p.name for p in (tmp_path / "assets").iterdir()] == ["experts"]  # nothing installed
 
 
 def test_a_failing_trainer_fails_the_call(tmp_path):
