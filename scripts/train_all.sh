@@ -251,41 +251,38 @@ install() {
   echo "installed the experts into $INSTALL/experts/ and the selectors into $INSTALL/selectors/"
 }
 
-if [ "$shipped" = 1 ]; then  # stage 3 only, over the experts installed in $INSTALL/experts
-  for s in $SPEEDS; do
-    mkdir -p "$expert_dir/$s" && cp "$INSTALL/experts/$s/policy.msgpack" "$expert_dir/$s/" || exit 1
-  done
-else
-  experts_left=$(todo $expert_runs) || exit $?
-  if [ -n "$experts_left" ]; then
-    train experts $experts_left
-    pack $expert_runs
-    left=$(todo $expert_runs) || exit $?
-    if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"
-    else echo "the experts are done; the next call trains the selectors"; fi
-    exit 3
-  fi
-  for s in $SPEEDS; do
-    mkdir -p "$expert_dir/$s" && cp "$RUNS/ppo_$s/policy.msgpack" "$expert_dir/$s/" || exit 1
-  done
-  selectors_left=$(todo $selector_runs) || exit $?
-  if [ -n "$selectors_left" ]; then
-    train selectors $selectors_left
-    pack $selector_runs
-    left=$(todo $selector_runs) || exit $?
-    if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
-    install
-    echo "the selectors are done; the next call trains the variants"
-    exit 3
-  fi
-fi
-variants_left=$(todo $variant_runs) || exit $?
-if [ -n "$variants_left" ]; then
-  train variants $variants_left
-  pack $variant_runs
-  left=$(todo $variant_runs) || exit $?
+run_stage() {  # $1 stage, then its runs: returns 0 if all were done before this call; else trains
+  # the unfinished ones for one chunk and packs the stage's runs, exits 3 if some are left, and
+  # returns 1 if this call finished them
+  local stage=$1 left; shift
+  left=$(todo "$@") || exit $?
+  [ -z "$left" ] && return 0
+  train "$stage" $left
+  pack "$@"
+  left=$(todo "$@") || exit $?
   if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
+  return 1
+}
+
+copy_experts() {  # $1 a prefix: copies of $1<S>/policy.msgpack for the selectors to train over
+  local s
+  for s in $SPEEDS; do
+    mkdir -p "$expert_dir/$s" && cp "$1$s/policy.msgpack" "$expert_dir/$s/" || exit 1
+  done
+}
+
+if [ "$shipped" = 1 ]; then  # stage 3 only, over the experts installed in $INSTALL/experts
+  copy_experts "$INSTALL/experts/"
+else
+  if ! run_stage experts $expert_runs; then
+    echo "the experts are done; the next call trains the selectors"; exit 3
+  fi
+  copy_experts "$RUNS/ppo_"
+  if ! run_stage selectors $selector_runs; then
+    install; echo "the selectors are done; the next call trains the variants"; exit 3
+  fi
 fi
+run_stage variants $variant_runs || true
 [ "$shipped" = 1 ] || install
 install_selectors $variant_names
 echo "installed the variants into $INSTALL/selectors/<name>/"
