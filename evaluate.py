@@ -180,6 +180,14 @@ def eval_env_config(noise_level: float = 1.0,
                      command_curriculum=False, randomize="off")
 
 
+def check_difficulty(difficulty: tuple[float, float]) -> None:
+    """Refuses a --difficulty range whose low end exceeds its high end (EnvError); the bounds
+    themselves are checked with the other flags' RANGES."""
+    lo, hi = difficulty
+    if lo > hi:
+        raise EnvError(f"--difficulty {lo:g} {hi:g}: low must not exceed high")
+
+
 def decisions_per_episode(cfg: EnvConfig) -> int:
     """Selector decisions in one episode (10 s / 0.4 s = 25)."""
     return cfg.max_steps // ddqn_speed.DECISION_STEPS
@@ -1779,9 +1787,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
         decisions = decisions_per_episode(eval_env_config())
         if decisions % args.chunks:
             raise EnvError(f"--chunks {args.chunks} must divide the {decisions} decisions")
-        lo, hi = args.difficulty
-        if lo > hi:
-            raise EnvError(f"--difficulty {lo:g} {hi:g}: low must not exceed high")
+        check_difficulty(args.difficulty)
     except (EnvError, TerrainError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)

@@ -146,9 +146,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
         go1_env.check_ranges(args)
         if not args.seeds:
             raise EnvError("--seeds needs at least one value")
-        lo, hi = args.difficulty
-        if lo > hi:
-            raise EnvError(f"--difficulty {lo:g} {hi:g}: low must not exceed high")
+        evaluate.check_difficulty(args.difficulty)
     except EnvError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
