@@ -130,6 +130,13 @@ def make_results(*argv: str, python: str = sys.executable):
                           timeout=120, env=env)
 
 
+def installed_variants() -> tuple[str, ...]:
+    """The selector variants with a selector.msgpack in the repository's assets/selectors/, in
+    SELECTOR_VARIANTS order."""
+    return tuple(n for n in ddqn_speed.SELECTOR_VARIANTS
+                 if (REPO / "assets" / "selectors" / n / "selector.msgpack").is_file())
+
+
 def test_make_results_lists_commands_evaluate_accepts():
     import evaluate
 
@@ -143,6 +150,7 @@ def test_make_results_lists_commands_evaluate_accepts():
         script, *flags = line.split(": python ")[1].split()
         assert script == "evaluate.py"
         args = evaluate.parse_args(flags)
+        assert args.variants == installed_variants()  # every part gives each its row
         outs.add((evaluate.out_dir(args), args.ablation))
     assert len(outs) == 5  # no two parts write the same files
     assert make_results("--list", "mujoco").stdout.splitlines() == [lines[3]]
@@ -164,8 +172,10 @@ def test_make_results_stops_at_a_failing_part(tmp_path):
     r = make_results("noise0", "full", python=str(fake))
     assert r.returncode == 1, r.stdout + r.stderr
     assert "error: part noise0 failed (exit 3)" in r.stderr
+    variants = " ".join(installed_variants())
     assert (tmp_path / "calls").read_text().splitlines() == [
-        "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"]
+        "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"
+        + (f" --variants {variants}" if variants else "")]
 
 
 def test_a_chunk_shorter_than_the_compile_is_named(tmp_path):
