@@ -1642,6 +1642,13 @@ def selector_source(args: Args, name: str) -> tuple[str, tuple[float, ...], str]
     return str(Path(args.selector_dir, name, "selector.msgpack")), TIERS, make
 
 
+def installed_variants(selector_dir: str | Path = "assets/selectors") -> tuple[str, ...]:
+    """The names of ddqn_speed.SELECTOR_VARIANTS, in its order, that have a selector.msgpack in
+    <selector_dir>/<name>/ (what scripts/make_results.sh passes as --variants)."""
+    return tuple(n for n in ddqn_speed.SELECTOR_VARIANTS
+                 if Path(selector_dir, n, "selector.msgpack").is_file())
+
+
 def all_methods(args: Args) -> tuple[int, ...]:
     """--methods, then 7, 8, ... for the --variants."""
     return tuple(args.methods) + tuple(range(7, 7 + len(args.variants)))

@@ -33,10 +33,8 @@ done
 
 variants=$(JAX_PLATFORMS=cpu "$PYTHON" -c '
 import sys; sys.path.insert(0, ".")
-from pathlib import Path
-import ddqn_speed
-print(" ".join(n for n in ddqn_speed.SELECTOR_VARIANTS
-               if (Path("assets/selectors") / n / "selector.msgpack").is_file()))') || exit 1
+import evaluate
+print(" ".join(evaluate.installed_variants()))') || exit 1
 with_variants=${variants:+ --variants $variants}
 
 command_of() {

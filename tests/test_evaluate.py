@@ -224,6 +224,15 @@ def test_bad_flags_are_refused_in_one_line(argv, names, capsys):
     assert e.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and names in err[0]
 
 
+def test_installed_variants_are_the_variant_folders_with_a_selector(tmp_path):
+    for name in ("all", "look", "mine"):  # "mine" is not a SELECTOR_VARIANTS name
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "selector.msgpack").write_bytes(b"x")
+    (tmp_path / "fall").mkdir()  # a folder without its selector
+    assert evaluate.installed_variants(tmp_path) == ("look", "all")  # SELECTOR_VARIANTS order
+    assert evaluate.installed_variants(tmp_path / "none") == ()
+
+
 def test_good_flags_parse():
     args = evaluate.parse_args(["--methods", "4", "6", "--chunks", "25", "--difficulty", "1", "1"])
     assert args.methods == (4, 6) and args.chunks == 25 and args.difficulty == (1.0, 1.0)

@@ -130,13 +130,6 @@ def make_results(*argv: str, python: str = sys.executable):
                           timeout=120, env=env)
 
 
-def installed_variants() -> tuple[str, ...]:
-    """The selector variants with a selector.msgpack in the repository's assets/selectors/, in
-    SELECTOR_VARIANTS order."""
-    return tuple(n for n in ddqn_speed.SELECTOR_VARIANTS
-                 if (REPO / "assets" / "selectors" / n / "selector.msgpack").is_file())
-
-
 def test_make_results_lists_commands_evaluate_accepts():
     import evaluate
 
@@ -150,7 +143,8 @@ def test_make_results_lists_commands_evaluate_accepts():
         script, *flags = line.split(": python ")[1].split()
         assert script == "evaluate.py"
         args = evaluate.parse_args(flags)
-        assert args.variants == installed_variants()  # every part gives each its row
+        # every part gives each installed variant its row
+        assert args.variants == evaluate.installed_variants(REPO / "assets" / "selectors")
         outs.add((evaluate.out_dir(args), args.ablation))
     assert len(outs) == 5  # no two parts write the same files
     assert make_results("--list", "mujoco").stdout.splitlines() == [lines[3]]
@@ -172,7 +166,9 @@ def test_make_results_stops_at_a_failing_part(tmp_path):
     r = make_results("noise0", "full", python=str(fake))
     assert r.returncode == 1, r.stdout + r.stderr
     assert "error: part noise0 failed (exit 3)" in r.stderr
-    variants = " ".join(installed_variants())
+    import evaluate
+
+    variants = " ".join(evaluate.installed_variants(REPO / "assets" / "selectors"))
     assert (tmp_path / "calls").read_text().splitlines() == [
         "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"
         + (f" --variants {variants}" if variants else "")]
