@@ -64,7 +64,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Callable, ClassVar, Literal, Optional, Sequence
+from typing import Callable, ClassVar, Iterator, Literal, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -270,11 +270,12 @@ class Walk:
 
 
 def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
-                 chunk_ticks: int, noise_seed: int = 0,
-                 command_rule: Optional[Callable] = None,
+                 chunk_ticks: int, command_rule: Optional[Callable] = None,
                  engine: Optional[MujocoEngine] = None):
-    """(start, chunk): start(params) -> Walk places the robots; chunk(params, experts, sels,
-    walk) -> (walk, trace) runs `chunk_ticks` ticks of plan.tick policy steps.
+    """(start, chunk): start(params, noise_seed) -> Walk places the robots, their observation
+    noise drawn from noise_seed; chunk(params, experts, sels, walk) -> (walk, trace) runs
+    `chunk_ticks` ticks of plan.tick policy steps. Both compile once and serve every map set of
+    the env's shapes and every noise seed.
 
     specs: {name: SelectorSpec} of each of plan.selectors, whose arrays come in `sels` ({name:
     {"params", "normalizer"}}). command_rule(params, state) -> [maps, R] tier index, optional:
@@ -296,7 +297,7 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
             choice = jnp.where(sel == code, jnp.argmax(q, axis=-1), choice)
         return choice
 
-    def init(params):
+    def init(params, noise_seed):
         def one(p, route, key):
             return env.reset_to(p, key, jnp.array([0, route]), 0.0, 0.0)
         # the only randomness is the observation noise: robot (map, route) gets the same key under
@@ -371,14 +372,18 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
                     traces.append(jax.device_get(trace))
             return walk, {k: np.stack([t[k] for t in traces]) for k in traces[0]}
 
-    def start(params) -> Walk:
-        state = init(params)
+    init_jit = jax.jit(init)
+
+    def start(params, noise_seed: int) -> Walk:
+        if engine is not None:
+            engine.reset()
+        state = init_jit(params, jnp.asarray(noise_seed, jnp.int32))
         m, r = state.obs.shape[0], plan.route.size
         return Walk(state=state, alive=jnp.ones((m, r), bool), fell=jnp.zeros((m, r), bool),
                     by_type=jnp.zeros((m, r, len(TERRAIN_TYPES))),
                     choice=jnp.zeros((m, r), jnp.int32), ticks=jnp.zeros((), jnp.int32))
 
-    return jax.jit(start), chunk
+    return start, chunk
 
 
 def stack_params(params_list):
@@ -395,25 +400,28 @@ def eval_maps(cfg: EnvConfig, seeds) -> tuple[go1_env.Go1Env, go1_env.EnvParams,
 
 
 def run_rollout(env, plan: Plan, params, experts, actor_hidden, sels: dict, specs: dict,
-                chunks: int, noise_seed: int = 0, command_rule: Optional[Callable] = None,
-                engine: Optional[MujocoEngine] = None) -> tuple[Walk, dict]:
-    """All routes of `plan` for one episode, in `chunks` calls with progress between them, in MJX
-    or (engine) plain MuJoCo. Returns the final Walk and the trace [T, maps, R, ...] on the host,
-    with the spawn points' x as trace["start_x"] [maps, R]."""
+                chunks: int, noise_seeds: Sequence[int] = (0,),
+                command_rule: Optional[Callable] = None,
+                engine: Optional[MujocoEngine] = None) -> Iterator[tuple[Walk, dict]]:
+    """All routes of `plan` for one episode per noise seed, in MJX or (engine) plain MuJoCo,
+    compiled once for all seeds; each episode in `chunks` calls with progress between them.
+    Yields, seed after seed, the final Walk and the trace [T, maps, R, ...] on the host, with the
+    spawn points' x as trace["start_x"] [maps, R]."""
     ticks = env.cfg.max_steps // plan.tick
-    start, chunk = make_rollout(env, plan, actor_hidden, specs, ticks // chunks, noise_seed,
-                                command_rule, engine)
-    walk = start(params)
-    start_x = np.asarray(walk.state.data.qpos[..., 0])
-    traces = []
-    for c in range(chunks):
-        t = time.time()
-        walk, trace = chunk(params, experts, sels, walk)
-        traces.append(jax.device_get(trace))
-        done = (c + 1) * (ticks // chunks) * plan.tick * env.cfg.ctrl_dt
-        print_progress(done, env.cfg.episode_length_s, time.time() - t, first=c == 0)
-    trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
-    return jax.device_get(walk), {**trace, "start_x": start_x}
+    start, chunk = make_rollout(env, plan, actor_hidden, specs, ticks // chunks, command_rule,
+                                engine)
+    for i, noise_seed in enumerate(noise_seeds):
+        walk = start(params, noise_seed)
+        start_x = np.asarray(walk.state.data.qpos[..., 0])
+        traces = []
+        for c in range(chunks):
+            t = time.time()
+            walk, trace = chunk(params, experts, sels, walk)
+            traces.append(jax.device_get(trace))
+            done = (c + 1) * (ticks // chunks) * plan.tick * env.cfg.ctrl_dt
+            print_progress(done, env.cfg.episode_length_s, time.time() - t, first=i == c == 0)
+        trace = {k: np.concatenate([tr[k] for tr in traces]) for k in traces[0]}
+        yield jax.device_get(walk), {**trace, "start_x": start_x}
 
 
 def print_progress(done_s: float, total_s: float, wall_s: float, first: bool) -> None:
@@ -490,6 +498,11 @@ class MujocoEngine:
         self.torque = jax.jit(ddqn_speed.over_maps(env.substep_torque, (0, 0, None, 0, 0),
                                                    (0, 0, None, 0, 0)))
         self.finish = jax.jit(ddqn_speed.over_maps(self.finish_one, (None, 0, 0, 0, 0, 0, 0)))
+
+    def reset(self) -> None:
+        """Every MjData as new (no solver warm start from an earlier episode)."""
+        for model, data in zip((m for m in self.models for _ in range(self.robots)), self.datas):
+            mujoco.mj_resetData(model, data)
 
     def finish_one(self, params, state, action, qpos, qvel, tau, touching):
         """finish_step of one robot from MuJoCo's physics state: qpos, qvel after the step, tau
@@ -1186,9 +1199,8 @@ def ablation(args: Args) -> dict:
         dist = {m: [] for m in methods}
         falls = {m: [] for m in methods}
         commands = {m: np.zeros((len(TERRAIN_TYPES), len(TIERS)), np.int64) for m in selectors}
-        for seed in args.ablation_seeds:
-            print(f"ablation, {setting} difficulty: ", end="")
-            run = run_methods(args, pol, methods, seed, difficulty)
+        print(f"ablation, {setting} difficulty: ", end="")
+        for run in run_methods(args, pol, methods, args.ablation_seeds, difficulty):
             plan, trace, fell = run["plan"], run["trace"], run["walk"].fell
             physics, threads = run["physics"], run["threads"]
             for m in methods:
@@ -1693,10 +1705,11 @@ def load_policies(args: Args, methods: Sequence[int]) -> Policies:
     return pol
 
 
-def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seed: int,
-                difficulty) -> dict:
-    """One episode of every route of `methods` on the evaluation maps, summarised: {"results"
-    (per method, `summarise`), "plan", "walk", "trace", "terrains", "cfg", "physics",
+def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seeds: Sequence[int],
+                difficulty) -> Iterator[dict]:
+    """One episode of every route of `methods` on the evaluation maps per noise seed (the maps,
+    the engine and the compiled rollout built once), summarised; yields per seed {"results" (per
+    method, `summarise`), "plan", "walk", "trace", "dist", "terrains", "cfg", "physics",
     "threads"}."""
     cfg = eval_env_config(args.noise_level, difficulty)
     env, params, terrains = eval_maps(cfg, args.seeds)
@@ -1705,22 +1718,26 @@ def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seed: i
     engine = (MujocoEngine(env, terrains, plan.route.size, args.workers)
               if args.engine == "mujoco" else None)
     physics = engine_info(args.engine, env.mj_model)
-    print(f"methods {list(methods)} x {len(args.seeds)} maps x {args.episodes} routes"
-          f" = {plan.route.size * len(args.seeds)} robots, noise seed {noise_seed}"
-          f"{difficulty_text(difficulty)}, {jax.devices()[0].platform}; " + physics_text(physics)
-          + (f", {len(engine.chunks)} threads" if engine is not None else ""), flush=True)
-    walk, trace = run_rollout(env, plan, params, pol.experts, pol.actor_hidden, pol.sels,
-                              pol.specs, args.chunks, noise_seed, engine=engine)
-    fell = walk.fell
-    dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
-    xy, walking = trace["qpos"][..., :2], trace["alive"]
-    results = summarise(plan, dist, fell, walk.by_type, trace["command"], walking,
-                        fall_tiles(terrains, xy, walking, fell, cfg.ctrl_dt),
-                        tiles_entered(terrains, xy, walking), args.seeds,
-                        {m: method_description(m, args.variants) for m in methods})
-    return {"results": results, "plan": plan, "walk": walk, "trace": trace, "dist": dist,
-            "terrains": terrains, "cfg": cfg, "physics": physics,
-            "threads": len(engine.chunks) if engine is not None else None}
+    threads = len(engine.chunks) if engine is not None else None
+    head = (f"methods {list(methods)} x {len(args.seeds)} maps x {args.episodes} routes"
+            f" = {plan.route.size * len(args.seeds)} robots, noise seed {{}}"
+            f"{difficulty_text(difficulty)}, {jax.devices()[0].platform}; " + physics_text(physics)
+            + (f", {threads} threads" if engine is not None else ""))
+    print(head.format(noise_seeds[0]), flush=True)
+    episodes = run_rollout(env, plan, params, pol.experts, pol.actor_hidden, pol.sels, pol.specs,
+                           args.chunks, noise_seeds, engine=engine)
+    for i, (walk, trace) in enumerate(episodes):
+        fell = walk.fell
+        dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
+        xy, walking = trace["qpos"][..., :2], trace["alive"]
+        results = summarise(plan, dist, fell, walk.by_type, trace["command"], walking,
+                            fall_tiles(terrains, xy, walking, fell, cfg.ctrl_dt),
+                            tiles_entered(terrains, xy, walking), args.seeds,
+                            {m: method_description(m, args.variants) for m in methods})
+        yield {"results": results, "plan": plan, "walk": walk, "trace": trace, "dist": dist,
+               "terrains": terrains, "cfg": cfg, "physics": physics, "threads": threads}
+        if i + 1 < len(noise_seeds):
+            print(head.format(noise_seeds[i + 1]), flush=True)
 
 
 def run_meta(args: Args, pol: Policies, methods, physics: dict, threads, t0: float) -> dict:
@@ -1745,7 +1762,7 @@ def evaluate(args: Args) -> dict:
     methods = all_methods(args)
     pol = load_policies(args, methods)
     print("Table 4: ", end="")
-    run = run_methods(args, pol, methods, args.noise_seed, args.difficulty)
+    run, = run_methods(args, pol, methods, (args.noise_seed,), args.difficulty)
     results, plan, trace, fell = run["results"], run["plan"], run["trace"], run["walk"].fell
     meta = run_meta(args, pol, methods, run["physics"], run["threads"], t0)
     meta.update(noise_seed=args.noise_seed, difficulty=list(args.difficulty))

@@ -119,8 +119,8 @@ def run(args: Args) -> dict:
     print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes"
           f"{evaluate.difficulty_text(args.difficulty)}, {jax.devices()[0].platform}", flush=True)
     t = time.time()
-    walk, trace = evaluate.run_rollout(env, plan, params, experts, actor_hidden, {}, {}, chunks=5,
-                                       command_rule=command_rule)
+    (walk, trace), = evaluate.run_rollout(env, plan, params, experts, actor_hidden, {}, {},
+                                          chunks=5, command_rule=command_rule)
     fell = walk.fell
     # [maps, robots]
     dist = evaluate.route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])

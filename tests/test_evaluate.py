@@ -135,9 +135,9 @@ def test_every_method_meets_the_same_observation_noise():
     first_obs = {}
     for level in (1.0, 0.0):
         env, one_map = go1_env.make_env(evaluate.eval_env_config(level), seed=1000)
-        start, _ = evaluate.make_rollout(env, plan, (16,), {}, 1, noise_seed=3)
+        start, _ = evaluate.make_rollout(env, plan, (16,), {}, 1)
         params = evaluate.stack_params([one_map, one_map])
-        first_obs[level] = np.asarray(start(params).state.obs)  # [2, R, 235]
+        first_obs[level] = np.asarray(start(params, 3).state.obs)  # [2, R, 235]
     noisy, exact = first_obs[1.0], first_obs[0.0]
     np.testing.assert_array_equal(noisy[:, plan.method == 1], noisy[:, plan.method == 6])
     assert not np.allclose(noisy[0], noisy[1])  # the same terrain twice, two noise draws
@@ -300,7 +300,7 @@ def test_each_selector_decides_on_its_own_observation_and_period(random_checkpoi
 
     start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 6,
                                          command_rule=rule)
-    walk = start(params)
+    walk = start(params, 0)
     _, trace = chunk(params, pol.experts, pol.sels, walk)
     command = np.asarray(trace["command"])[:, 0]  # [60 steps, R]
     one_map = jax.tree.map(lambda x: x[0], params)
