@@ -1,6 +1,6 @@
 """evaluate.py's two physics engines: MJX and plain MuJoCo (`evaluate.MujocoEngine`, `--engine
-mujoco`) build the same observation from the same state and walk alike on a plane; the flag and
-the engine refuse what they cannot run."""
+mujoco`) build the same observation from the same state and walk alike on a plane; a reset
+plain-MuJoCo engine walks as a new one; the flag and the engine refuse what they cannot run."""
 
 import subprocess
 import sys
@@ -100,6 +100,26 @@ def test_both_engines_walk_alike_on_a_plane(eval_env, flat_params, plane):
     assert (np.asarray(mujoco_state.data.qpos[..., 2]) > 0.2).all()  # still standing after 1 s
     assert not np.asarray(mujoco_state.terminated).any()
     assert np.asarray(mujoco_state.step_count).tolist() == [[STEPS] * N]
+
+
+def test_a_reset_engine_walks_as_a_new_one(plane):
+    """engine.reset() leaves no trace of the last episode (the solver's warm start included): the
+    same start and actions after a reset give the same states bit for bit, as the noise seeds of
+    one evaluate.run_rollout need."""
+    engine, params = plane["engine"], plane["params"]
+    fresh = mujoco.MjData(engine.models[0])
+    walks = []
+    for _ in range(2):
+        engine.reset()
+        for data in engine.datas:
+            np.testing.assert_array_equal(data.qacc_warmstart, fresh.qacc_warmstart)
+            assert data.time == fresh.time
+        state = with_map_axis(plane["start"])
+        for k in range(3):
+            state = engine.step(params, state, sine_action(k)[None])
+        walks.append(np.asarray(state.data.qpos))
+        assert np.abs(np.stack([d.qacc_warmstart for d in engine.datas])).max() > 0
+    np.testing.assert_array_equal(walks[0], walks[1])
 
 
 def test_the_mujoco_engine_refuses_a_randomised_robot():

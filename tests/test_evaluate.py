@@ -138,6 +138,10 @@ def test_every_method_meets_the_same_observation_noise():
         start, _ = evaluate.make_rollout(env, plan, (16,), {}, 1)
         params = evaluate.stack_params([one_map, one_map])
         first_obs[level] = np.asarray(start(params, 3).state.obs)  # [2, R, 235]
+        if level == 1.0:  # the noise seed is an argument of the compiled start, not a constant
+            np.testing.assert_array_equal(np.asarray(start(params, 3).state.obs),
+                                          first_obs[level])
+            assert not np.allclose(np.asarray(start(params, 4).state.obs), first_obs[level])
     noisy, exact = first_obs[1.0], first_obs[0.0]
     np.testing.assert_array_equal(noisy[:, plan.method == 1], noisy[:, plan.method == 6])
     assert not np.allclose(noisy[0], noisy[1])  # the same terrain twice, two noise draws
