@@ -1719,11 +1719,14 @@ def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seeds: 
               if args.engine == "mujoco" else None)
     physics = engine_info(args.engine, env.mj_model)
     threads = len(engine.chunks) if engine is not None else None
-    head = (f"methods {list(methods)} x {len(args.seeds)} maps x {args.episodes} routes"
-            f" = {plan.route.size * len(args.seeds)} robots, noise seed {{}}"
-            f"{difficulty_text(difficulty)}, {jax.devices()[0].platform}; " + physics_text(physics)
-            + (f", {threads} threads" if engine is not None else ""))
-    print(head.format(noise_seeds[0]), flush=True)
+    def head(noise_seed: int) -> None:
+        print(f"methods {list(methods)} x {len(args.seeds)} maps x {args.episodes} routes"
+              f" = {plan.route.size * len(args.seeds)} robots, noise seed {noise_seed}"
+              f"{difficulty_text(difficulty)}, {jax.devices()[0].platform}; "
+              + physics_text(physics) + (f", {threads} threads" if engine is not None else ""),
+              flush=True)
+
+    head(noise_seeds[0])
     episodes = run_rollout(env, plan, params, pol.experts, pol.actor_hidden, pol.sels, pol.specs,
                            args.chunks, noise_seeds, engine=engine)
     for i, (walk, trace) in enumerate(episodes):
@@ -1737,7 +1740,7 @@ def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seeds: 
         yield {"results": results, "plan": plan, "walk": walk, "trace": trace, "dist": dist,
                "terrains": terrains, "cfg": cfg, "physics": physics, "threads": threads}
         if i + 1 < len(noise_seeds):
-            print(head.format(noise_seeds[i + 1]), flush=True)
+            head(noise_seeds[i + 1])
 
 
 def run_meta(args: Args, pol: Policies, methods, physics: dict, threads, t0: float) -> dict:
