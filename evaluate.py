@@ -372,16 +372,20 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, actor_hidden, specs: dict,
                     traces.append(jax.device_get(trace))
             return walk, {k: np.stack([t[k] for t in traces]) for k in traces[0]}
 
-    init_jit = jax.jit(init)
-
-    def start(params, noise_seed: int) -> Walk:
-        if engine is not None:
-            engine.reset()
-        state = init_jit(params, jnp.asarray(noise_seed, jnp.int32))
+    @jax.jit
+    def first_walk(params, noise_seed) -> Walk:
+        # compiled whole: every array comes out committed to the device, as chunk's outputs do;
+        # a new mix of committed and uncommitted arguments would make chunk compile again
+        state = init(params, noise_seed)
         m, r = state.obs.shape[0], plan.route.size
         return Walk(state=state, alive=jnp.ones((m, r), bool), fell=jnp.zeros((m, r), bool),
                     by_type=jnp.zeros((m, r, len(TERRAIN_TYPES))),
                     choice=jnp.zeros((m, r), jnp.int32), ticks=jnp.zeros((), jnp.int32))
+
+    def start(params, noise_seed: int) -> Walk:
+        if engine is not None:
+            engine.reset()
+        return first_walk(params, jnp.asarray(noise_seed, jnp.int32))
 
     return start, chunk
 

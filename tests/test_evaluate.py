@@ -305,7 +305,9 @@ def test_each_selector_decides_on_its_own_observation_and_period(random_checkpoi
     start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 6,
                                          command_rule=rule)
     walk = start(params, 0)
-    _, trace = chunk(params, pol.experts, pol.sels, walk)
+    after, trace = chunk(params, pol.experts, pol.sels, walk)
+    chunk(params, pol.experts, pol.sels, after)
+    assert chunk._cache_size() == 1  # start's Walk and chunk's own: one compiled chunk
     command = np.asarray(trace["command"])[:, 0]  # [60 steps, R]
     one_map = jax.tree.map(lambda x: x[0], params)
     for m, name in ((6, "four"), (7, "fastlook")):
