@@ -1723,17 +1723,15 @@ def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seeds: 
               if args.engine == "mujoco" else None)
     physics = engine_info(args.engine, env.mj_model)
     threads = len(engine.chunks) if engine is not None else None
-    def head(noise_seed: int) -> None:
+    episodes = run_rollout(env, plan, params, pol.experts, pol.actor_hidden, pol.sels, pol.specs,
+                           args.chunks, noise_seeds, engine=engine)
+    for noise_seed in noise_seeds:
         print(f"methods {list(methods)} x {len(args.seeds)} maps x {args.episodes} routes"
               f" = {plan.route.size * len(args.seeds)} robots, noise seed {noise_seed}"
               f"{difficulty_text(difficulty)}, {jax.devices()[0].platform}; "
               + physics_text(physics) + (f", {threads} threads" if engine is not None else ""),
               flush=True)
-
-    head(noise_seeds[0])
-    episodes = run_rollout(env, plan, params, pol.experts, pol.actor_hidden, pol.sels, pol.specs,
-                           args.chunks, noise_seeds, engine=engine)
-    for i, (walk, trace) in enumerate(episodes):
+        walk, trace = next(episodes)  # the seed's episode runs here
         fell = walk.fell
         dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
         xy, walking = trace["qpos"][..., :2], trace["alive"]
@@ -1743,8 +1741,6 @@ def run_methods(args: Args, pol: Policies, methods: Sequence[int], noise_seeds: 
                             {m: method_description(m, args.variants) for m in methods})
         yield {"results": results, "plan": plan, "walk": walk, "trace": trace, "dist": dist,
                "terrains": terrains, "cfg": cfg, "physics": physics, "threads": threads}
-        if i + 1 < len(noise_seeds):
-            head(noise_seeds[i + 1])
 
 
 def run_meta(args: Args, pol: Policies, methods, physics: dict, threads, t0: float) -> dict:

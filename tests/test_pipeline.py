@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 import ddqn_speed
+import evaluate
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "train_all.sh"
@@ -131,8 +132,6 @@ def make_results(*argv: str, python: str = sys.executable):
 
 
 def test_make_results_lists_commands_evaluate_accepts():
-    import evaluate
-
     r = make_results("--list")
     assert r.returncode == 0 and r.stderr == "", r.stderr
     lines = r.stdout.splitlines()
@@ -166,8 +165,6 @@ def test_make_results_stops_at_a_failing_part(tmp_path):
     r = make_results("noise0", "full", python=str(fake))
     assert r.returncode == 1, r.stdout + r.stderr
     assert "error: part noise0 failed (exit 3)" in r.stderr
-    import evaluate
-
     variants = " ".join(evaluate.installed_variants(REPO / "assets" / "selectors"))
     assert (tmp_path / "calls").read_text().splitlines() == [
         "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"
