@@ -8,7 +8,8 @@
 #   ablation  python evaluate.py --ablation                                 -> results/ablation/
 # Every part adds `--variants NAME ...` for the selector variants installed in
 # assets/selectors/<name>/ (the names of ddqn_speed.SELECTOR_VARIANTS that scripts/train_all.sh
-# trains), so that each variant has its row in every table.
+# trains), so that each variant has its row in every table. results/h100/ is a GPU run this
+# script does not write (its command: docs/experiments.md, "Over 20 noise seeds").
 #   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all five, in this order)
 # --list prints the commands and runs nothing. The parts run one after another; each writes its
 # own files when it ends, so a part that fails leaves the others' files as they are: the script
