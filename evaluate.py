@@ -3,7 +3,7 @@ and the report of one expert.
 
     python evaluate.py                                   # Table 4 on 10 unseen maps x 7 routes
     python evaluate.py --expert assets/experts/3.5/policy.msgpack   # one expert's report
-    python evaluate.py --ablation --variants look fast fall hard all   # selectors against the fixed commands
+    python evaluate.py --ablation --variants look fast fall hard all   # against the fixed commands
 
 The paper (Zhang et al., Appl. Sci. 14(19):8697, 2024, §3, Table 4) compares the distance the Go1
 walks forward in 10 s under six control methods:
