@@ -27,6 +27,15 @@
     trunk - 4 spheres under the trunk corners, r 0.05, condim 1 (a touch is a fall)
   Robot geoms have contype 0 / conaffinity 1 and the terrain contype 1 / conaffinity 0, so the
   robot never collides with itself. Visual geoms (group 1) are contype 0 / conaffinity 0.
+
+  Contact slots (MJX only; plain MuJoCo ignores the custom numeric below): MJX's sphere-heightfield
+  function returns 4 contact slots per sphere, and every slot is a row of the constraint solve
+  whether it touches or not. `max_contact_points` keeps the 16 deepest slots of each condim group:
+  the feet's 16 (condim 3) stay as they are, the other spheres' 64 (condim 1) become 16. A robot
+  on its feet has at most 6 of those touching at once (each of the four shipped experts, 128
+  randomised robots for 10 s on its training ground, every level), so the cap drops only slots
+  that do not touch; with 32 slots instead of 80 the env steps 23% faster on an H100
+  (docs/gpu.md, Throughput).
 -->
 <mujoco model="go1">
   <compiler angle="radian" autolimits="true"/>
@@ -34,6 +43,10 @@
   <option timestep="0.004" integrator="Euler" iterations="1" ls_iterations="5" cone="pyramidal">
     <flag eulerdamp="disable"/>
   </option>
+
+  <custom>
+    <numeric name="max_contact_points" data="16"/>
+  </custom>
 
   <default>
     <geom contype="0" conaffinity="0" condim="1" friction="1.0 0.005 0.0001"/>

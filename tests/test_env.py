@@ -518,7 +518,9 @@ def _quat_rpy(roll, pitch, yaw):
 
 def test_touching_geoms_match_mujoco(eval_env, flat_params, flat_terrain):
     """Which feet, penalised leg spheres and trunk spheres touch the ground, read from MJX contacts by
-    touching_geoms, equals plain MuJoCo's contact list for the same poses on flat ground."""
+    touching_geoms, equals plain MuJoCo's contact list for the same poses on flat ground; where the
+    trunk lies in the ground, more condim-1 slots touch than the model's contact cap keeps, and the
+    16 deepest still show the trunk touching."""
     env = eval_env.env
     home = np.asarray(env.default_pose, np.float64)
     # trunk origin to the bottom of the rear feet / of the rear knees at the default pose (m); the
@@ -552,8 +554,14 @@ def test_touching_geoms_match_mujoco(eval_env, flat_params, flat_terrain):
         d.qpos[:] = q
         mujoco.mj_forward(m, d)
         touching = {int(c.geom[0] + c.geom[1] - terrain_id) for c in d.contact[:d.ncon] if c.dist < 0}
-        for g, arr in zip(groups, got):
-            np.testing.assert_array_equal(arr[k], np.isin(g, list(touching)), err_msg=f"pose {k}")
+        for name, g, arr in zip(("feet", "legs", "trunk"), groups, got):
+            mujoco_touching = np.isin(g, list(touching))
+            if k == 3:  # trunk in the ground: the cap keeps a subset, the trunk's slots among them
+                assert not np.any(arr[k] & ~mujoco_touching), f"pose {k}"
+                if name == "trunk":
+                    np.testing.assert_array_equal(arr[k], mujoco_touching, err_msg=f"pose {k}")
+            else:
+                np.testing.assert_array_equal(arr[k], mujoco_touching, err_msg=f"pose {k}")
     feet, legs, trunk = got
     assert feet[0].all() and not feet[1].any() and not legs[0].any() and not trunk[0].any()
     assert legs[2].any(axis=-1).all() and not trunk[2].any()

@@ -146,3 +146,43 @@ def test_stands_at_default_pose_on_flat_ground(eval_env, flat_params, unbatch):
     np.testing.assert_allclose(np.asarray(state.torques), pd, atol=0.05)
     # no calf or trunk touches the ground
     assert np.all(np.asarray(state.metrics["reward/collision"]) == 0.0)
+
+
+def test_contact_cap_drops_only_slots_that_do_not_touch(eval_env, flat_params, flat_terrain):
+    """assets/go1.xml's max_contact_points keeps the 16 deepest of MJX's contact slots per condim
+    group: the feet's 16 and 16 of the other spheres' 64. Where at most 16 of those touch (knees
+    in the ground, the robot on its side) the capped model's touching geoms and accelerations are
+    the uncapped model's: the slots left out carry no force. Where more touch (the trunk in the
+    ground) it keeps the 16 deepest, the trunk's among them."""
+    env = eval_env.env
+    dims = np.asarray(flat_params.data0._impl.contact.dim)
+    assert (dims == 3).sum() == 16 and (dims == 1).sum() == 16
+    m = go1_env.build_mj_model(env.cfg, flat_terrain)
+    m.numeric_data[m.numeric("max_contact_points").id] = -1  # no cap (MJX reads it in put_model)
+    uncapped = mjx.put_model(m, impl="jax")
+    uncapped_data0 = mjx.make_data(uncapped, impl="jax")
+    assert np.asarray(uncapped_data0._impl.contact.dim).shape == (80,)
+
+    s = np.sqrt(0.5)
+    knee_drop = 0.10652 + 0.025  # trunk origin to the bottom of the rear knees at the default pose
+    poses = [(knee_drop - 0.01, (1.0, 0.0, 0.0, 0.0)),  # all knees about 1 cm in, feet deep
+             (0.06, (s, s, 0.0, 0.0)),  # on its side
+             (0.04, (1.0, 0.0, 0.0, 0.0))]  # trunk, hips and knees in the ground
+    qpos = jnp.asarray(np.stack([np.r_[20.0, 20.0 + k, z, quat, np.asarray(env.default_pose)]
+                                 for k, (z, quat) in enumerate(poses)]), jnp.float32)
+
+    def probe(model, data0):
+        def one(q):
+            data = mjx.forward(model, data0.replace(qpos=q))
+            c = data._impl.contact
+            return env.touching_geoms(data), data.qacc, jnp.sum((c.dist < 0) & (c.dim == 1))
+        return jax.device_get(jax.jit(jax.vmap(one))(qpos))
+
+    touch, qacc, n_touch = probe(flat_params.model, flat_params.data0)
+    touch_u, qacc_u, n_touch_u = probe(uncapped, uncapped_data0)
+    assert list(n_touch_u[:2]) == list(n_touch[:2]) and 0 < n_touch_u[0] < n_touch_u[1] <= 16
+    for k in range(2):
+        np.testing.assert_array_equal(touch[k], touch_u[k], err_msg=f"pose {k}")
+        np.testing.assert_allclose(qacc[k], qacc_u[k], rtol=1e-4, atol=1e-3, err_msg=f"pose {k}")
+    assert n_touch_u[2] > 16 and n_touch[2] == 16
+    assert not np.any(touch[2] & ~touch_u[2]) and touch[2][env.trunk_geoms].all()
