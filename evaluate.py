@@ -44,6 +44,13 @@ checkpoints), figure5.png (rendered frames when an offscreen OpenGL is available
 command along that route), speed_tracking.md/.json (--track-speed); ablation/ablation.md,
 ablation.json and commands.png (--ablation). Each table's header and json name the engine and its
 solver settings.
+
+A run repeats bit for bit on one machine, on a GPU too: this module turns on XLA's deterministic
+GPU ops (`--xla_gpu_deterministic_ops`, added to XLA_FLAGS before JAX starts, unless XLA_FLAGS
+already sets it), which sum MJX's scatter-adds in a fixed order instead of with atomic additions.
+They cost an evaluation no measurable time and cost training 38% of its env throughput
+(docs/gpu.md), so the training scripts leave them off. A program that starts JAX before it
+imports this module runs without them.
 """
 
 from __future__ import annotations
@@ -66,18 +73,22 @@ from functools import partial
 from pathlib import Path
 from typing import Callable, ClassVar, Iterator, Literal, Optional, Sequence
 
-import jax
-import jax.numpy as jnp
-import mujoco
-import numpy as np
-from flax import struct
+if "xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
+                                                     "--xla_gpu_deterministic_ops=true")))
 
-import ddqn_speed
-import go1_env
-import ppo_expert
-import terrain as terrain_lib
-from go1_env import EnvConfig, EnvError
-from terrain import TERRAIN_TYPES, TIERS, TerrainConfig, TerrainError
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from flax import struct  # noqa: E402
+
+import ddqn_speed  # noqa: E402
+import go1_env  # noqa: E402
+import ppo_expert  # noqa: E402
+import terrain as terrain_lib  # noqa: E402
+from go1_env import EnvConfig, EnvError  # noqa: E402
+from terrain import TERRAIN_TYPES, TIERS, TerrainConfig, TerrainError  # noqa: E402
 
 PAPER_TABLE4 = {1: 4.8, 2: 13.8, 3: 21.1, 4: 20.5, 5: 24.2, 6: 25.5}
 METHODS = {

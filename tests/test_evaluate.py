@@ -4,6 +4,7 @@ end-to-end run in each engine, the expert report, and scripts/rule_commands.py."
 import csv
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -770,3 +771,19 @@ def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
     # the method-5 rule has method 4's commands but keeps the 2.5 m/s expert
     assert rc.RULES[rc.METHOD5_EXPERT] == rc.RULES[list(rc.RULES)[0]]
     assert method5["falls"] == 1
+
+
+@pytest.mark.parametrize("given, expected", [
+    ("--xla_cpu_enable_fast_math=false",
+     "--xla_cpu_enable_fast_math=false --xla_gpu_deterministic_ops=true"),
+    ("--xla_gpu_deterministic_ops=false", "--xla_gpu_deterministic_ops=false"),
+])
+def test_importing_evaluate_turns_on_deterministic_gpu_ops(given, expected):
+    """evaluate.py adds XLA's deterministic GPU ops to XLA_FLAGS before JAX starts, keeping the
+    user's other flags and a setting of its own."""
+    code = "import os, evaluate; print(os.environ['XLA_FLAGS'])"
+    env = {**os.environ, "XLA_FLAGS": given, "JAX_PLATFORMS": "cpu"}
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                         env=env, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == expected
