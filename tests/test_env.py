@@ -518,9 +518,13 @@ def _quat_rpy(roll, pitch, yaw):
 
 def test_touching_geoms_match_mujoco(eval_env, flat_params, flat_terrain):
     """Which feet, penalised leg spheres and trunk spheres touch the ground, read from MJX contacts by
-    touching_geoms, equals plain MuJoCo's contact list for the same poses on flat ground; where the
-    trunk lies in the ground, more condim-1 slots touch than the model's contact cap keeps, and the
-    16 deepest still show the trunk touching."""
+    touching_geoms, equals plain MuJoCo's contact list for the same poses on flat ground.
+
+    go1.xml's contact cap (max_contact_points: the 16 deepest of MJX's slots per condim group, the
+    feet's 16 and 16 of the other spheres' 64) against the same model without it: where at most
+    16 condim-1 slots touch (knees in the ground, the robot on its side) touching geoms and
+    accelerations are the uncapped model's, since the slots left out carry no force; where more
+    touch (the trunk in the ground) the 16 deepest are kept, the trunk's among them."""
     env = eval_env.env
     home = np.asarray(env.default_pose, np.float64)
     # trunk origin to the bottom of the rear feet / of the rear knees at the default pose (m); the
@@ -540,12 +544,15 @@ def test_touching_geoms_match_mujoco(eval_env, flat_params, flat_terrain):
 
     groups = (env.foot_geoms, env.penalised_geoms, env.trunk_geoms)
 
-    def contacts(q):
-        data = mjx.forward(flat_params.model, flat_params.data0.replace(qpos=q))
-        touching = env.touching_geoms(data)
-        return tuple(touching[g] for g in groups)
+    def probe(model, data0):
+        def one(q):
+            data = mjx.forward(model, data0.replace(qpos=q))
+            c = data._impl.contact
+            return env.touching_geoms(data), data.qacc, jnp.sum((c.dist < 0) & (c.dim == 1))
+        return jax.device_get(jax.jit(jax.vmap(one))(jnp.asarray(qpos, jnp.float32)))
 
-    got = [np.asarray(c) for c in jax.jit(jax.vmap(contacts))(jnp.asarray(qpos, jnp.float32))]
+    touch, qacc, n_touch = probe(flat_params.model, flat_params.data0)
+    got = [touch[:, g] for g in groups]
 
     m = go1_env.build_mj_model(env.cfg, flat_terrain)
     terrain_id = m.geom("terrain").id
@@ -566,6 +573,23 @@ def test_touching_geoms_match_mujoco(eval_env, flat_params, flat_terrain):
     assert feet[0].all() and not feet[1].any() and not legs[0].any() and not trunk[0].any()
     assert legs[2].any(axis=-1).all() and not trunk[2].any()
     assert trunk[3].any()
+
+    dims = np.asarray(flat_params.data0._impl.contact.dim)
+    assert (dims == 3).sum() == 16 and (dims == 1).sum() == 16
+    m.numeric_data[m.numeric("max_contact_points").id] = -1  # no cap (MJX reads it in put_model)
+    uncapped = mjx.put_model(m, impl="jax")
+    uncapped_data0 = mjx.make_data(uncapped, impl="jax")
+    assert np.asarray(uncapped_data0._impl.contact.dim).shape == (80,)
+    touch_u, qacc_u, n_touch_u = probe(uncapped, uncapped_data0)
+    assert 0 < n_touch_u[2] < n_touch_u[4] <= 16  # knees in; on its side
+    assert n_touch_u[3] > 16 and n_touch[3] == 16  # the trunk in the ground
+    for k in range(len(poses)):
+        if k == 3:
+            assert not np.any(touch[k] & ~touch_u[k]) and touch[k][env.trunk_geoms].all()
+        else:
+            assert n_touch[k] == n_touch_u[k], f"pose {k}"
+            np.testing.assert_array_equal(touch[k], touch_u[k], err_msg=f"pose {k}")
+            np.testing.assert_allclose(qacc[k], qacc_u[k], rtol=1e-4, atol=1e-3, err_msg=f"pose {k}")
 
 
 # ----------------------------------------------------------------------------------------------
