@@ -32,7 +32,7 @@
   function returns 4 contact slots per sphere, and every slot is a row of the constraint solve
   whether it touches or not. `max_contact_points` keeps the 16 deepest slots of each condim group:
   the feet's 16 (condim 3) stay as they are, the other spheres' 64 (condim 1) become 16. A robot
-  on its feet has at most 6 of those touching at once (each of the four shipped experts, 128
+  on its feet has at most 9 of those touching at once (each of the four shipped experts, 128
   randomised robots for 10 s on its training ground, every level: bench/contact_slots.py), so
   the cap drops only slots that do not touch; with 32 slots instead of 80 the env steps 23%
   faster on an H100 (docs/gpu.md, Throughput).
