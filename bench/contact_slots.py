@@ -24,6 +24,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar, Literal, Optional, Sequence
 
 import jax
@@ -36,13 +37,15 @@ import go1_env  # noqa: E402
 import ppo_expert  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
 
+REPO = Path(__file__).resolve().parents[1]
 
 @dataclass(frozen=True)
 class Args:
     """Count the touching contact slots per condim group while experts walk their own ground."""
 
     experts: tuple[str, ...] = tuple(f"assets/experts/{s}/policy.msgpack" for s in terrain_lib.TIERS)
-    """The experts' policy.msgpack files."""
+    """The experts' policy.msgpack files (a relative path not found from here is taken from the
+    repository root)."""
     num_envs: int = 128
     """Robots per expert."""
     steps: int = 500
@@ -127,7 +130,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
         go1_env.check_ranges(args)
         if not args.experts:
             raise go1_env.EnvError("--experts needs at least one policy.msgpack")
-        missing = [p for p in args.experts if not os.path.isfile(p)]
+        found = tuple(p if os.path.isfile(p) or os.path.isabs(p) else str(REPO / p)
+                      for p in args.experts)
+        missing = [p for p, f in zip(args.experts, found) if not os.path.isfile(f)]
+        args = dataclasses.replace(args, experts=found)
         if missing:
             raise go1_env.EnvError(f"--experts: no such file: {', '.join(missing)}")
     except go1_env.EnvError as e:
