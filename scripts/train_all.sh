@@ -63,7 +63,8 @@ if [ "$shipped" = 1 ]; then
     fi
   done
 fi
-export JAX_DEFAULT_MATMUL_PRECISION=highest XLA_FLAGS=--xla_gpu_triton_gemm_any=true \
+export JAX_DEFAULT_MATMUL_PRECISION=highest \
+       XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_triton_gemm_any=true" \
        JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache PYTHONUNBUFFERED=1
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
 card=${card:-cpu}
