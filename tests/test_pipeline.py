@@ -1,6 +1,7 @@
-"""scripts/train_all.sh: what it refuses before anything starts, and a failing trainer failing the
-call (each test a few seconds: no training step runs); scripts/make_results.sh: its commands are
-ones evaluate.py accepts, and a failing part stops it.
+"""scripts/train_all.sh: what it refuses before anything starts, the caller's XLA flags reaching
+the trainers, and a failing trainer failing the call (each test a few seconds: no training step
+runs); scripts/make_results.sh: its commands are ones evaluate.py accepts, and a failing part
+stops it.
 
 A whole pipeline from nothing to installed files takes minutes even at toy sizes on a CPU (four
 PPO iterations and two selector iterations to compile), so it is a manual check, in docs/gpu.md:
@@ -48,6 +49,21 @@ def test_a_flag_a_trainer_refuses_stops_the_call_before_anything_starts(tmp_path
     assert "Traceback" not in r.stdout + r.stderr and "experts:" not in r.stdout
     assert list(tmp_path.iterdir()) == []  # no run folder, no log
 
+
+
+def test_the_callers_xla_flags_reach_the_trainers(tmp_path):
+    """train_all.sh adds its GPU flag to XLA_FLAGS and keeps the caller's: an interpreter that
+    notes its XLA_FLAGS sees both (here the trainers' flag check, which refuses at once)."""
+    seen = tmp_path / "xla_flags.txt"
+    python = tmp_path / "python"
+    python.write_text(f'#!/bin/sh\necho "$XLA_FLAGS" >> {seen}\nexec {sys.executable} "$@"\n')
+    python.chmod(0o755)
+    r = train_all(tmp_path, "60", EXPERT_ARGS="--num-envs 0 --allow-cpu", PYTHON=str(python),
+                  XLA_FLAGS="--xla_cpu_enable_fast_math=false")
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = seen.read_text().splitlines()
+    want = "--xla_cpu_enable_fast_math=false --xla_gpu_triton_gemm_any=true"
+    assert lines and set(lines) == {want}
 
 def test_an_unknown_variant_is_refused_before_anything_starts(tmp_path):
     r = train_all(tmp_path, "60", VARIANTS="look slow")
