@@ -50,7 +50,6 @@ def test_a_flag_a_trainer_refuses_stops_the_call_before_anything_starts(tmp_path
     assert list(tmp_path.iterdir()) == []  # no run folder, no log
 
 
-
 def test_the_callers_xla_flags_reach_the_trainers(tmp_path):
     """train_all.sh adds its GPU flag to XLA_FLAGS and keeps the caller's: an interpreter that
     notes its XLA_FLAGS sees both (here the trainers' flag check, which refuses at once)."""
@@ -64,6 +63,7 @@ def test_the_callers_xla_flags_reach_the_trainers(tmp_path):
     lines = seen.read_text().splitlines()
     want = "--xla_cpu_enable_fast_math=false --xla_gpu_triton_gemm_any=true"
     assert lines and set(lines) == {want}
+
 
 def test_an_unknown_variant_is_refused_before_anything_starts(tmp_path):
     r = train_all(tmp_path, "60", VARIANTS="look slow")
