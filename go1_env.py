@@ -182,6 +182,10 @@ class EnvConfig:
     """Domain randomisation: 'uniform' draws every episode's dynamics from the ranges below (and
     pushes the robot); 'off' is the nominal robot (evaluation); 'edges' fixes every range at its
     harder end, with the pushes at full strength (a worst-case check)."""
+    edges_share: float = 0.0
+    """'uniform' only: the share of episodes whose robot and ground are instead those of 'edges'
+    (every range at its harder end; the pushes stay random), so that training meets the corner of
+    the ranges that a uniform draw almost never reaches; 0 = every episode uniform."""
     ground_friction: tuple[float, float] = (0.4, 1.25)
     """Friction coefficient of feet on the ground (nominal 1.0)."""
     trunk_added_mass: tuple[float, float] = (-1.0, 2.0)
@@ -291,7 +295,7 @@ class EnvConfig:
         ground_friction=(0.01, 5.0), trunk_added_mass=(-4.0, 20.0), trunk_com_offset=(0.0, 0.2),
         link_mass_scale=(0.1, 10.0), kp_scale=(0.1, 10.0), kd_scale=(0.0, 10.0),
         motor_strength=(0.1, 10.0), joint_friction_scale=(0.0, 10.0), armature_scale=(0.0, 10.0),
-        action_delay=(0.0, 3600.0), push_interval_s=(0.02, 3600.0), push_speed=(0.0, 5.0))
+        action_delay=(0.0, 3600.0), edges_share=(0.0, 1.0), push_interval_s=(0.02, 3600.0), push_speed=(0.0, 5.0))
 
     def __post_init__(self):
         if terrain_lib.range_violation(self) is None:  # else check_ranges refuses it by its flag
@@ -576,32 +580,43 @@ class Go1Env:
                         joint_friction=one, armature=one, delay=jnp.zeros((), jnp.int32),
                         push=jnp.zeros((), bool))
 
+    def edges_dynamics(self) -> Dynamics:
+        """The 'edges' robot: every range at its harder end (pushes on; at full strength in the
+        'edges' mode)."""
+        cfg = self.cfg
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return Dynamics(
+            friction=f32(cfg.ground_friction[0]), trunk_mass=f32(cfg.trunk_added_mass[1]),
+            trunk_com=jnp.zeros(3), link_scale=jnp.full(12, cfg.link_mass_scale[1]),
+            kp=f32(cfg.kp_scale[0]), kd=f32(cfg.kd_scale[0]),
+            strength=jnp.full(12, cfg.motor_strength[0]),
+            joint_friction=f32(cfg.joint_friction_scale[1]), armature=f32(cfg.armature_scale[1]),
+            delay=jnp.asarray(int(round(cfg.action_delay[1] / cfg.sim_dt)), jnp.int32),
+            push=jnp.asarray(cfg.push_speed > 0))
+
     def sample_dynamics(self, key) -> Dynamics:
-        """One episode's Dynamics under cfg.randomize ('edges': each range's harder end)."""
+        """One episode's Dynamics under cfg.randomize ('edges': each range's harder end; 'uniform':
+        a uniform draw, or with probability cfg.edges_share the 'edges' robot)."""
         cfg = self.cfg
         if cfg.randomize == "off":
             return self.nominal_dynamics()
-        n = cfg.n_substeps
         if cfg.randomize == "edges":
-            f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-            return Dynamics(
-                friction=f32(cfg.ground_friction[0]), trunk_mass=f32(cfg.trunk_added_mass[1]),
-                trunk_com=jnp.zeros(3), link_scale=jnp.full(12, cfg.link_mass_scale[1]),
-                kp=f32(cfg.kp_scale[0]), kd=f32(cfg.kd_scale[0]),
-                strength=jnp.full(12, cfg.motor_strength[0]),
-                joint_friction=f32(cfg.joint_friction_scale[1]), armature=f32(cfg.armature_scale[1]),
-                delay=jnp.asarray(int(round(cfg.action_delay[1] / cfg.sim_dt)), jnp.int32),
-                push=jnp.asarray(cfg.push_speed > 0))
+            return self.edges_dynamics()
+        n = cfg.n_substeps
         k = jax.random.split(key, 10)
         u = lambda i, r, shape=(): jax.random.uniform(k[i], shape, minval=r[0], maxval=r[1])  # noqa: E731
         lo, hi = (int(round(t / cfg.sim_dt)) for t in cfg.action_delay)
-        return Dynamics(
+        dyn = Dynamics(
             friction=u(0, cfg.ground_friction), trunk_mass=u(1, cfg.trunk_added_mass),
             trunk_com=u(2, (-cfg.trunk_com_offset, cfg.trunk_com_offset), (3,)),
             link_scale=u(3, cfg.link_mass_scale, (12,)), kp=u(4, cfg.kp_scale), kd=u(5, cfg.kd_scale),
             strength=u(6, cfg.motor_strength, (12,)), joint_friction=u(7, cfg.joint_friction_scale),
             armature=u(8, cfg.armature_scale),
             delay=jax.random.randint(k[9], (), lo, min(hi, n) + 1), push=jnp.asarray(cfg.push_speed > 0))
+        if cfg.edges_share == 0:
+            return dyn
+        at_edges = jax.random.uniform(jax.random.fold_in(key, 10)) < cfg.edges_share
+        return jax.tree.map(lambda e, d: jnp.where(at_edges, e, d), self.edges_dynamics(), dyn)
 
     def episode_model(self, model: mjx.Model, dyn: Dynamics) -> mjx.Model:
         """The MJX model with one episode's Dynamics written in (inside the compiled step)."""

@@ -450,6 +450,28 @@ def test_dynamics_draws(train_env, eval_env):
     assert bool(e.push)
 
 
+def test_edges_share_mixes_the_edges_robot_into_uniform_draws(train_env):
+    """With edges_share p, a share p of 'uniform' episodes gets the 'edges' robot, whole; the others
+    keep the draws they get with p = 0."""
+    cfg = train_env.env.cfg
+    keys = jax.random.split(jax.random.key(1), 2000)
+    plain = jax.vmap(train_env.env.sample_dynamics)(keys)
+    mixed_env = go1_env.Go1Env(dataclasses.replace(cfg, edges_share=0.25), train_env.terrain)
+    mixed = jax.vmap(mixed_env.sample_dynamics)(keys)
+    e = mixed_env.edges_dynamics()
+    at_edges = np.asarray(mixed.friction) == np.float32(cfg.ground_friction[0])
+    assert 0.21 < at_edges.mean() < 0.29
+    for field in ("trunk_mass", "kp", "kd", "joint_friction", "armature", "delay"):
+        np.testing.assert_array_equal(np.asarray(getattr(mixed, field))[at_edges],
+                                      np.asarray(getattr(e, field)), err_msg=field)
+        np.testing.assert_array_equal(np.asarray(getattr(mixed, field))[~at_edges],
+                                      np.asarray(getattr(plain, field))[~at_edges], err_msg=field)
+    np.testing.assert_array_equal(np.asarray(mixed.strength)[at_edges],
+                                  np.broadcast_to(np.asarray(e.strength), (at_edges.sum(), 12)))
+    with pytest.raises(go1_env.EnvError, match="--edges-share 1.5 must lie in"):
+        go1_env.check_ranges(dataclasses.replace(cfg, edges_share=1.5), "--")
+
+
 def test_episode_model_writes_the_dynamics(eval_env, flat_params):
     """episode_model puts an episode's friction, masses, centre of mass, joint friction and
     armature into the MJX model, and a heavier, slipperier robot moves differently."""
