@@ -393,6 +393,7 @@ class Dynamics:
     armature: jax.Array  # [] factor on the joints' armature
     delay: jax.Array  # [] int: substeps of a policy step that still use the last step's targets
     push: jax.Array  # [] bool: pushes on
+    edges: jax.Array  # [] bool: the 'edges' robot (randomize 'edges', or drawn by edges_share)
 
 
 @struct.dataclass
@@ -507,7 +508,7 @@ REWARD_TERMS = tuple(f.name for f in dataclasses.fields(RewardScales))
 
 
 EPISODE_METRICS = ("episode/done", "episode/return", "episode/length", "episode/fell", "episode/level",
-                   "speed/forward", "speed/command")
+                   "episode/edges", "speed/forward", "speed/command")
 
 
 def zero_metrics(shape) -> dict:
@@ -578,7 +579,7 @@ class Go1Env:
         return Dynamics(friction=one, trunk_mass=jnp.zeros(()), trunk_com=jnp.zeros(3),
                         link_scale=jnp.ones(12), kp=one, kd=one, strength=jnp.ones(12),
                         joint_friction=one, armature=one, delay=jnp.zeros((), jnp.int32),
-                        push=jnp.zeros((), bool))
+                        push=jnp.zeros((), bool), edges=jnp.zeros((), bool))
 
     def edges_dynamics(self) -> Dynamics:
         """The 'edges' robot: every range at its harder end (pushes on; at full strength in the
@@ -592,7 +593,7 @@ class Go1Env:
             strength=jnp.full(12, cfg.motor_strength[0]),
             joint_friction=f32(cfg.joint_friction_scale[1]), armature=f32(cfg.armature_scale[1]),
             delay=jnp.asarray(int(round(cfg.action_delay[1] / cfg.sim_dt)), jnp.int32),
-            push=jnp.asarray(cfg.push_speed > 0))
+            push=jnp.asarray(cfg.push_speed > 0), edges=jnp.ones((), bool))
 
     def sample_dynamics(self, key) -> Dynamics:
         """One episode's Dynamics under cfg.randomize ('edges': each range's harder end; 'uniform':
@@ -612,7 +613,8 @@ class Go1Env:
             link_scale=u(3, cfg.link_mass_scale, (12,)), kp=u(4, cfg.kp_scale), kd=u(5, cfg.kd_scale),
             strength=u(6, cfg.motor_strength, (12,)), joint_friction=u(7, cfg.joint_friction_scale),
             armature=u(8, cfg.armature_scale),
-            delay=jax.random.randint(k[9], (), lo, min(hi, n) + 1), push=jnp.asarray(cfg.push_speed > 0))
+            delay=jax.random.randint(k[9], (), lo, min(hi, n) + 1), push=jnp.asarray(cfg.push_speed > 0),
+            edges=jnp.zeros((), bool))
         if cfg.edges_share == 0:
             return dyn
         at_edges = jax.random.uniform(jax.random.fold_in(key, 10)) < cfg.edges_share
@@ -971,6 +973,7 @@ class Go1Env:
             "episode/length": step_count.astype(jnp.float32),
             "episode/fell": terminated.astype(jnp.float32),
             "episode/level": state.tile[0].astype(jnp.float32),
+            "episode/edges": state.dynamics.edges.astype(jnp.float32),
             "speed/forward": lin_vel[0],
             "speed/command": command[0],
         })

@@ -293,6 +293,14 @@ def value_loss_fn(value, value_old, returns, clip, clip_value: bool = True):
     return jnp.mean(jnp.maximum(jnp.square(value - returns), jnp.square(clipped - returns)))
 
 
+def curriculum_tracking(tracking_reward, edges, weight):
+    """The unscaled tracking_lin_vel reward the command curriculum judges: the mean over the steps
+    of robots that are not on the 'edges' robot (go1_env.EnvConfig.edges_share), which track
+    less well and would otherwise hold the range back (0 if there are none)."""
+    normal = 1.0 - edges
+    return (tracking_reward * normal).sum() / jnp.maximum(normal.sum(), 1.0) / weight
+
+
 def command_curriculum(command_range, tracking, top, threshold=0.8, step=0.5):
     """legged_gym's command curriculum: widen the top of the range by `step` (up to `top`) when
     the mean unscaled tracking_lin_vel reward exceeds `threshold`."""
@@ -624,7 +632,8 @@ def make_train(args: Args, env: go1_env.Go1Env, mesh: Mesh):
         if env.cfg.command_curriculum:
             # judged once per episode length, as legged_gym does, so that the robots have met
             # the commands of the last widening before the next one
-            tracking = env_metrics["reward/tracking_lin_vel"].mean() / track_weight
+            tracking = curriculum_tracking(env_metrics["reward/tracking_lin_vel"],
+                                           env_metrics["episode/edges"], track_weight)
             widened = command_curriculum(ts.command_range, tracking, tier_hi)
             due = (ts.iteration + 1) % curriculum_period == 0
             ts = ts.replace(command_range=jnp.where(due, widened, ts.command_range))

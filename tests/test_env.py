@@ -447,7 +447,7 @@ def test_dynamics_draws(train_env, eval_env):
     assert float(e.trunk_mass) == pytest.approx(cfg.trunk_added_mass[1])
     assert np.all(np.asarray(e.strength) == np.float32(cfg.motor_strength[0]))
     assert float(e.kp) == pytest.approx(cfg.kp_scale[0]) and int(e.delay) == cfg.n_substeps
-    assert bool(e.push)
+    assert bool(e.push) and bool(e.edges) and not bool(nominal.edges) and not np.asarray(d.edges).any()
 
 
 def test_edges_share_mixes_the_edges_robot_into_uniform_draws(train_env):
@@ -461,6 +461,7 @@ def test_edges_share_mixes_the_edges_robot_into_uniform_draws(train_env):
     e = mixed_env.edges_dynamics()
     at_edges = np.asarray(mixed.friction) == np.float32(cfg.ground_friction[0])
     assert 0.21 < at_edges.mean() < 0.29
+    np.testing.assert_array_equal(np.asarray(mixed.edges), at_edges)
     for field in ("trunk_mass", "kp", "kd", "joint_friction", "armature", "delay"):
         np.testing.assert_array_equal(np.asarray(getattr(mixed, field))[at_edges],
                                       np.asarray(getattr(e, field)), err_msg=field)
@@ -468,6 +469,12 @@ def test_edges_share_mixes_the_edges_robot_into_uniform_draws(train_env):
                                       np.asarray(getattr(plain, field))[~at_edges], err_msg=field)
     np.testing.assert_array_equal(np.asarray(mixed.strength)[at_edges],
                                   np.broadcast_to(np.asarray(e.strength), (at_edges.sum(), 12)))
+    # each step reports whether its robot is the edges one (the command curriculum leaves it out)
+    state = train_env.reset(train_env.params, _keys(7))
+    flags = np.arange(N) % 2 == 0
+    state = state.replace(dynamics=state.dynamics.replace(edges=jnp.asarray(flags)))
+    out = train_env.step(train_env.params, state, jnp.zeros((N, 12)))
+    np.testing.assert_array_equal(np.asarray(out.metrics["episode/edges"]), flags.astype(np.float32))
     with pytest.raises(go1_env.EnvError, match="--edges-share 1.5 must lie in"):
         go1_env.check_ranges(dataclasses.replace(cfg, edges_share=1.5), "--")
 

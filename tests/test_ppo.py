@@ -174,6 +174,19 @@ def test_command_curriculum(hi, tracking, expected_hi):
     np.testing.assert_allclose(out, [-1.0, expected_hi], rtol=1e-6)
 
 
+def test_the_command_curriculum_judges_the_robots_off_the_edges():
+    """Steps on the 'edges' robot leave the curriculum's tracking mean; without any it is the
+    plain mean."""
+    weight = 0.02
+    reward = weight * jnp.array([[0.9, 0.2, 0.9], [0.7, 0.1, 0.9]])  # [T, N]
+    edges = jnp.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    assert float(ppo_expert.curriculum_tracking(reward, edges, weight)) == pytest.approx(0.85)
+    assert float(ppo_expert.curriculum_tracking(reward, 0 * edges, weight)) == pytest.approx(3.7 / 6)
+    out = ppo_expert.command_curriculum(jnp.array([-1.0, 3.0]),
+                                        ppo_expert.curriculum_tracking(reward, edges, weight), 3.5)
+    assert float(out[1]) == 3.5  # held back at 3.0 by the mean over all robots (0.62)
+
+
 def test_normalizer_folds_batches_like_their_concatenation():
     rng = np.random.default_rng(2)
     a = rng.normal(3.0, 2.0, size=(3, 40, 235)).astype(np.float32)  # [T, N, 235]: leading axes fold too
