@@ -300,3 +300,20 @@ def check_tier_error(result, out_dir: Path) -> None:
     lines = [line for line in text.splitlines() if "unknown speed tier 2.0" in line]
     assert len(lines) == 1 and all(str(t) in lines[0] for t in terrain_lib.TIERS), text
     assert not out_dir.exists()
+
+
+# EnvConfig fields that the shipped policy files (assets/) predate, each with the value that the
+# code which trained them behaved as. A saved config without such a field loads with its default
+# (evaluate.env_config_from_dict), so that default must still be this value; retraining the
+# shipped policies empties this table.
+PREDATED_ENV_FIELDS = {"edges_share": 0.0}
+
+
+def with_predated_fields(saved_env: dict, recipe_env) -> dict:
+    """A shipped file's saved EnvConfig dict with the PREDATED_ENV_FIELDS it lacks, after checking
+    that the recipe's value of each is the one the file trained with."""
+    out = dict(saved_env)
+    for name, value in PREDATED_ENV_FIELDS.items():
+        assert getattr(recipe_env, name) == value, name
+        out.setdefault(name, value)
+    return out

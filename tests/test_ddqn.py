@@ -32,7 +32,7 @@ import pytest
 import ddqn_speed
 import go1_env
 import ppo_expert
-from conftest import check_tier_error
+from conftest import check_tier_error, with_predated_fields
 from ddqn_speed import DECISION_STEPS, CheckpointError, expert_path
 from go1_env import OBS_SIZE
 from terrain import TERRAIN_TYPES, TIERS
@@ -635,6 +635,7 @@ def test_shipped_selectors_are_the_recipes_over_the_shipped_experts():
         sel = ddqn_speed.load_selector(path)
         assert sel.speeds == recipe.speeds and ddqn_speed.same_experts(sel.trained_over, files)
         saved = json.loads(ddqn_speed.read_blob(path)["args"])
+        saved["env"] = with_predated_fields(saved["env"], recipe.env)
         assert plain(saved) == plain(json.loads(json.dumps(dataclasses.asdict(recipe)))), name
         assert sel.meta["iteration"] == recipe.iterations == 40, name
         if name in ("four", "single"):

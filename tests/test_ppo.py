@@ -32,7 +32,7 @@ import tyro
 from flax import traverse_util
 from scipy import integrate, stats
 
-from conftest import check_tier_error
+from conftest import check_tier_error, with_predated_fields
 import go1_env
 import ppo_expert
 from ppo_expert import Args, CheckpointError
@@ -412,7 +412,8 @@ def test_shipped_expert_is_a_light_policy_file(speed):
         args = tyro.cli(Args, args=shlex.split(run["command"])[2:])
         host = dict(out_dir=None, resume=None, checkpoint_every_s=recipe.checkpoint_every_s)
         assert dataclasses.replace(args, **host) == recipe, run["command"]
-    assert policy.env_config == json.loads(json.dumps(dataclasses.asdict(recipe.env)))
+    saved_env = with_predated_fields(policy.env_config, recipe.env)
+    assert saved_env == json.loads(json.dumps(dataclasses.asdict(recipe.env)))
     assert meta["iteration"] == recipe.num_iterations and meta["env_steps"] >= ppo_expert.TIER_STEPS[speed]
     assert meta["wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in meta["runs"]), abs=0.1 * len(meta["runs"]))
     rows = read_log(path.parent / "log.csv")  # the shipped log ends where the policy does
