@@ -295,7 +295,8 @@ class EnvConfig:
         ground_friction=(0.01, 5.0), trunk_added_mass=(-4.0, 20.0), trunk_com_offset=(0.0, 0.2),
         link_mass_scale=(0.1, 10.0), kp_scale=(0.1, 10.0), kd_scale=(0.0, 10.0),
         motor_strength=(0.1, 10.0), joint_friction_scale=(0.0, 10.0), armature_scale=(0.0, 10.0),
-        action_delay=(0.0, 3600.0), edges_share=(0.0, 1.0), push_interval_s=(0.02, 3600.0), push_speed=(0.0, 5.0))
+        action_delay=(0.0, 3600.0), edges_share=(0.0, 1.0), push_interval_s=(0.02, 3600.0),
+        push_speed=(0.0, 5.0))
 
     def __post_init__(self):
         if terrain_lib.range_violation(self) is None:  # else check_ranges refuses it by its flag
