@@ -86,10 +86,17 @@ elif mode == "state":
     for name, command in zip(rest[::2], rest[1::2]):
         script, *flags = shlex.split(command)
         mod = ppo_expert if script == "ppo_expert.py" else ddqn_speed
+        light_name = "policy.msgpack" if mod is ppo_expert else "selector.msgpack"
+        # a finished run needs only its light file (and a selector its report), so that a later
+        # stage can go on from the light files alone; an unfinished one needs its checkpoint.
+        # Here only the run's state is read: a folder with a light file and no checkpoint is
+        # parsed as an --overwrite (never run as one), so that parse_args does not refuse it.
+        if "--out-dir" in flags and (Path(flags[flags.index("--out-dir") + 1]) / light_name).is_file():
+            flags = flags + ["--overwrite"]
         args = mod.parse_args(flags)
+        light = args.run_dir / light_name
         state = "start"
-        if args.resume is not None:
-            light = args.run_dir / ("policy.msgpack" if mod is ppo_expert else "selector.msgpack")
+        if light.is_file() or args.resume is not None:
             try:
                 meta = json.loads(mod.read_blob(light)["meta"])
             except mod.CheckpointError as e:
@@ -98,6 +105,10 @@ elif mode == "state":
             report_due = (mod is ddqn_speed and args.report_episodes > 0
                           and not (args.run_dir / "choices.md").is_file())
             state = "resume" if meta["iteration"] < end or report_due else "done"
+            if state == "resume" and args.resume is None:
+                print(f"error: {light} is at iteration {meta['iteration']} of {end}, and there is "
+                      f"no checkpoint.msgpack beside it to go on from", file=sys.stderr)
+                sys.exit(2)
         print(name, state)
 else:
     print(f"\n{'stage':9s}  {'run':11s}  {'env steps':>13s}  {'runs':>4s}  {'wall s':>7s}  "

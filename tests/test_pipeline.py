@@ -119,6 +119,43 @@ def test_shipped_experts_trains_the_variants_over_the_installed_experts(tmp_path
     assert [p.name for p in (tmp_path / "assets").iterdir()] == ["experts"]  # nothing installed
 
 
+def light_experts(runs: Path) -> None:
+    """runs/ppo_<S>/ with the shipped experts' light files only, as unpacked on another machine
+    without their checkpoints."""
+    for speed in ("0.5", "1.5", "2.5", "3.5"):
+        (runs / f"ppo_{speed}").mkdir(parents=True)
+        for name in ("policy.msgpack", "log.csv", "curve.png"):
+            shutil.copy(REPO / "assets" / "experts" / speed / name, runs / f"ppo_{speed}" / name)
+
+
+def test_finished_experts_need_only_their_light_files(tmp_path):
+    """Experts without checkpoints whose policy files have reached their end count as done: the
+    call goes on to the selectors over copies of them (which here refuse the CPU)."""
+    runs = tmp_path / "runs"
+    light_experts(runs)
+    r = train_all(tmp_path, "60")
+    assert r.returncode == 1, r.stdout + r.stderr
+    for name in ("four", "single"):
+        assert f"error: ddqn_{name} exited with status 2" in r.stderr
+    for speed in ("0.5", "1.5", "2.5", "3.5"):
+        assert not (runs / f"ppo_{speed}" / "train.log").exists()  # no expert trained
+        assert ((runs / "experts" / speed / "policy.msgpack").read_bytes()
+                == (runs / f"ppo_{speed}" / "policy.msgpack").read_bytes())
+    (chunk,) = (runs / "train_all.csv").read_text().splitlines()
+    assert chunk.split(",")[1] == "selectors"
+
+
+def test_an_unfinished_run_without_its_checkpoint_is_refused(tmp_path):
+    runs = tmp_path / "runs"
+    light_experts(runs)
+    r = train_all(tmp_path, "60", EXPERT_ARGS="--total-timesteps 300000000")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == [
+        f"error: {runs / 'ppo_0.5' / 'policy.msgpack'} is at iteration 509 of 1526, and there is "
+        "no checkpoint.msgpack beside it to go on from"]
+    assert sorted(p.name for p in runs.iterdir()) == [f"ppo_{s}" for s in ("0.5", "1.5", "2.5", "3.5")]
+
+
 def test_a_failing_trainer_fails_the_call(tmp_path):
     """Without --allow-cpu each expert refuses the CPU and exits 2 at once: the call exits 1 and
     names every failed run and its log, and still packs what there is."""
