@@ -5,11 +5,12 @@
 
 --video rolls each evaluation route out in MJX the way evaluate.py does (the paper's Table 4
 setting: an unseen 7x7 mixed map, the start on the grid's first column facing +x) for two robots
-at once: the dual layer (the selector picks the speed command and its expert, the paper's method
-6, once per its decision period: 0.4 s for the shipped selectors) and a fixed command with its
-own expert (3.5 m/s, method 4). Both are then rendered offscreen in plain MuJoCo, a camera
-following each trunk, with the commanded and actual speed and the running expert drawn on every
-frame, and encoded with imageio-ffmpeg.
+at once, each policy step dual_layer.policy's dual-layer step: the dual layer (the selector picks
+the speed command and its expert, the paper's method 6, once per its decision period: 0.4 s for
+the shipped selectors) and a fixed command with its own expert (3.5 m/s, method 4). Both are then
+rendered offscreen in plain MuJoCo (dual_layer/render.py's scene, Figure 5's), a camera following
+each trunk, with the commanded and actual speed and the running expert drawn on every frame, and
+encoded with imageio-ffmpeg.
 
 --viewer steps one robot in MJX on a route and shows it in MuJoCo's passive viewer; the arrow keys
 fix its speed command (and so its expert), Home hands the command back to the selector.
@@ -31,7 +32,6 @@ if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
 
 import dataclasses  # noqa: E402
 import time  # noqa: E402
-import warnings  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from typing import ClassVar, Optional, Sequence  # noqa: E402
 
@@ -40,11 +40,16 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-import ddqn_speed  # noqa: E402
 import go1_env  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
+from dual_layer import render  # noqa: E402
+from dual_layer.policy import (Experts, Selector, SelectorNet, checked_selector,  # noqa: E402
+                               dual_layer_step, greedy_command, load_experts, same_experts)
+from dual_layer.routes import (EXPERT_DIR, SELECTOR_FOUR, eval_env_config,  # noqa: E402
+                               route_distance)
+from dual_layer.run import CheckpointError, parse_flags  # noqa: E402
 from go1_env import EnvConfig, EnvError  # noqa: E402
-from terrain import TIERS, TerrainConfig, TerrainError  # noqa: E402
+from terrain import TIERS, TerrainError  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -60,18 +65,17 @@ class Args:
     routes: tuple[int, ...] = (4,)
     """Routes: the tile row (0-6) of the start on the map's first column, as in evaluate.py."""
     map_seed: int = 1000
-    """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). The default
-    route is Figure 5's: in `python evaluate.py`'s Table 4 run with the shipped policies the
-    fixed 3.5 m/s command fell there and the dual layer did not (results/table4.json lists every
-    fall); the noise draws here are play.py's own, so a route's outcome may differ from the
-    table's."""
+    """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). On the default
+    route, in `python evaluate.py`'s Table 4 run with the shipped policies, the fixed 3.5 m/s
+    command falls and the dual layer does not (results/table4.json lists every fall); the noise
+    draws here are play.py's own, so a route's outcome may differ from the table's."""
     seconds: float = 10.0
     """Length of a route (s); evaluate.py's routes are 10 s."""
     compare_speed: float = 3.5
     """Fixed speed command (m/s) of the right-hand robot, driven by that speed's expert."""
-    expert_dir: str = "assets/experts"
+    expert_dir: str = EXPERT_DIR
     """Folder with <speed>/policy.msgpack for the four experts."""
-    selector: str = "assets/selectors/four/selector.msgpack"
+    selector: str = SELECTOR_FOUR
     """The selector over the four experts (ddqn_speed.py --experts four)."""
     noise_level: float = 1.0
     """Observation noise in units of the training noise, as evaluate.py's --noise-level."""
@@ -105,33 +109,31 @@ class Args:
         gif_fps=(1, 50), gif_width=(64, 1920))
 
 
+def check_args(args: Args) -> None:
+    """The checks across flags and of the display (EnvError), and the env's own."""
+    if args.video and args.viewer:
+        raise EnvError("--video and --viewer exclude each other: pick one")
+    if args.compare_speed not in TIERS:
+        raise EnvError(f"--compare-speed {args.compare_speed} has no expert; pick one of "
+                       f"{list(TIERS)}")
+    for name in ("width", "height"):
+        if getattr(args, name) % 8:
+            raise EnvError(f"--{name} {getattr(args, name)} must be a multiple of 8 (the "
+                           "encoder's blocks)")
+    if args.gif is not None and args.gif_start + args.gif_seconds > args.seconds + 1e-9:
+        raise EnvError(f"--gif-start {args.gif_start} + --gif-seconds {args.gif_seconds} must "
+                       f"not exceed --seconds {args.seconds}")
+    display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    if args.viewer and sys.platform != "darwin" and not display:
+        raise EnvError("--viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); "
+                       "--video renders offscreen")
+    env_config(args)  # the env's own consistency checks
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range and consistency check; a bad flag prints one line
     `error: ...` to stderr and exits 2 (tyro's own code), before any work or file."""
-    args = terrain_lib.parse_cli(Args, argv)
-    try:
-        go1_env.check_ranges(args)
-        if args.video and args.viewer:
-            raise EnvError("--video and --viewer exclude each other: pick one")
-        if args.compare_speed not in TIERS:
-            raise EnvError(f"--compare-speed {args.compare_speed} has no expert; pick one of "
-                           f"{list(TIERS)}")
-        for name in ("width", "height"):
-            if getattr(args, name) % 8:
-                raise EnvError(f"--{name} {getattr(args, name)} must be a multiple of 8 (the "
-                               "encoder's blocks)")
-        if args.gif is not None and args.gif_start + args.gif_seconds > args.seconds + 1e-9:
-            raise EnvError(f"--gif-start {args.gif_start} + --gif-seconds {args.gif_seconds} must "
-                           f"not exceed --seconds {args.seconds}")
-        display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-        if args.viewer and sys.platform != "darwin" and not display:
-            raise EnvError("--viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); "
-                           "--video renders offscreen")
-        env_config(args)  # the env's own consistency checks
-    except (EnvError, TerrainError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    return args
+    return parse_flags(Args, argv, check_args)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -139,66 +141,53 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
 # ----------------------------------------------------------------------------------------------
 
 def env_config(args: Args) -> EnvConfig:
-    """evaluate.py's setting: the eval layout, the nominal robot (no domain randomisation or
-    pushes), no resets or curricula, facing +x at the tile centre, one episode the length of the
-    route."""
-    terrain = TerrainConfig(layout="eval", seed=args.map_seed,
-                            eval_difficulty=tuple(args.difficulty))
-    return EnvConfig(tier=TIERS[-1], terrain=terrain, noise_level=args.noise_level,
-                     randomize="off", auto_reset=False, random_heading=False, spawn_jitter=0.0,
-                     curriculum=False, command_curriculum=False, episode_length_s=args.seconds)
+    """evaluate.py's setting (dual_layer.routes.eval_env_config: the eval layout, the nominal
+    robot, no resets or curricula, facing +x at the tile centre) on the map of --map-seed, one
+    episode the length of the route."""
+    cfg = eval_env_config(args.noise_level, args.difficulty)
+    return dataclasses.replace(cfg, episode_length_s=args.seconds,
+                               terrain=dataclasses.replace(cfg.terrain, seed=args.map_seed))
 
 
-def load_policies(args: Args):
-    """The four experts (stacked) and the selector; refuses a selector trained over other files."""
-    experts, actor_hidden, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    selector = ddqn_speed.load_selector(args.selector)
-    if selector.speeds != TIERS:
-        raise ddqn_speed.CheckpointError(f"{args.selector} runs the experts "
-                                         f"{list(selector.speeds)} m/s; play.py needs a selector "
-                                         f"over all four, {list(TIERS)}")
-    if not ddqn_speed.same_experts(selector.trained_over, files):
-        raise ddqn_speed.CheckpointError(f"{args.selector} was trained over other expert files "
-                                         f"than those in {args.expert_dir}")
-    return experts, actor_hidden, selector
+def load_policies(args: Args) -> tuple[Experts, Selector]:
+    """The four experts (stacked) and the selector over them; refuses a selector over other
+    experts or trained over other files."""
+    experts, files = load_experts(args.expert_dir, TIERS)
+    selector = checked_selector(args.selector, TIERS,
+                                f"python ddqn_speed.py --out-dir {Path(args.selector).parent}")
+    if not same_experts(selector.trained_over, files):
+        raise CheckpointError(f"{args.selector} was trained over other expert files than those in "
+                              f"{args.expert_dir}")
+    return experts, selector
 
 
-def make_rollout(env: go1_env.Go1Env, actor_hidden, selector: ddqn_speed.Selector, compare: int):
-    """Jitted (params, experts, selector params, selector normaliser, state [2]) -> trace [T, 2],
-    T the route's policy steps rounded up to whole decisions: robot 0 takes the selector's command
-    every selector.decision_steps steps, chosen on its own observation (ddqn_speed.selector_obs:
-    the experts' and its look-ahead scan), robot 1 the fixed tier `compare`."""
-    speeds = jnp.asarray(TIERS)
+def make_rollout(env: go1_env.Go1Env, compare: int):
+    """Jitted (params, experts, sel: SelectorNet, state [2]) -> trace [T, 2], T the route's
+    policy steps rounded up to whole decisions: every sel.decision_steps steps robot 0 takes the
+    selector's command (`greedy_command`, on its own observation: the experts' and its
+    look-ahead scan) and robot 1 the fixed tier `compare`; each robot then runs its command's
+    expert (`dual_layer_step`)."""
     fixed = jnp.array([-1, compare])
-    step = jax.vmap(env.step, (None, 0, 0))
-    set_command = jax.vmap(env.set_command)
-    observe = jax.vmap(lambda params, obs, qpos: ddqn_speed.selector_obs(
-        env, selector.look_ahead, params, obs, qpos), (None, 0, 0))
-    decisions = -(-env.cfg.max_steps // selector.decision_steps)
 
     @jax.jit
-    def rollout(params, experts, sel_params, sel_norm, state):
+    def rollout(params, experts: Experts, sel: SelectorNet, state):
         def decision(carry, _):
             state, alive, fell = carry
-            obs = observe(params, state.obs, state.data.qpos)  # [2, 235 + K]
-            q = ddqn_speed.q_values(selector.q_hidden, sel_params, sel_norm, obs)  # [2, 4]
-            choice = jnp.where(fixed >= 0, fixed, jnp.argmax(q, axis=-1))
-            state = set_command(state, speeds[choice])
+            choice = jnp.where(fixed >= 0, fixed, greedy_command(env, sel, params, state))
 
-            def policy_step(carry, _):
+            def policy_step(carry, t):
                 state, alive, fell = carry
-                action = ddqn_speed.stacked_action(actor_hidden, experts, choice, state.obs)
-                state = step(params, state, action)
+                state = dual_layer_step(env, params, experts, state, choice, choice, t == 0)
                 fell = fell | (alive & state.terminated)
                 alive = alive & ~(state.terminated | state.truncated)
                 trace = {"qpos": state.data.qpos, "command": state.command[:, 0], "choice": choice,
                          "speed": state.metrics["speed/forward"], "alive": alive, "fell": fell}
                 return (state, alive, fell), trace
 
-            return jax.lax.scan(policy_step, (state, alive, fell), None,
-                                length=selector.decision_steps)
+            return jax.lax.scan(policy_step, (state, alive, fell), jnp.arange(sel.decision_steps))
 
         init = (state, jnp.ones(2, bool), jnp.zeros(2, bool))
+        decisions = -(-env.cfg.max_steps // sel.decision_steps)
         _, trace = jax.lax.scan(decision, init, None, length=decisions)
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)  # [T, 2, ...]
 
@@ -216,7 +205,7 @@ def roll_route(args: Args, rollout, env, params, experts, selector, route: int) 
     """The route's trace on the host: qpos [T + 1, 2, 19] (the start first), and per step
     [T, 2]: command, choice (tier index), speed, alive, fell."""
     state = start_states(env, params, route, args.noise_seed)
-    trace = jax.device_get(rollout(params, experts, selector.params, selector.normalizer, state))
+    trace = jax.device_get(rollout(params, experts, selector.net, state))
     t = env.cfg.max_steps
     trace = {k: np.asarray(v[:t]) for k, v in trace.items()}
     trace["qpos"] = np.concatenate([np.asarray(state.data.qpos)[None], trace["qpos"]])
@@ -227,71 +216,11 @@ def roll_route(args: Args, rollout, env, params, experts, selector, route: int) 
 # Rendering in plain MuJoCo
 # ----------------------------------------------------------------------------------------------
 
-def render_model(cfg: EnvConfig, terrain: terrain_lib.Terrain, xy: np.ndarray, margin: float = 4.0):
-    """The Go1 on the part of the map within `margin` m of the points xy [n, 2] (the route), with
-    a checker texture on the ground and a sky. Visual only: nothing is simulated in it."""
-    s = terrain.scale
-    lo = np.floor((xy.min(0) - margin - np.asarray(terrain.origin)) / s).astype(int)
-    hi = np.ceil((xy.max(0) + margin - np.asarray(terrain.origin)) / s).astype(int) + 1
-    lo, hi = np.maximum(lo, 0), np.minimum(hi, terrain.heights.shape)
-    strip = dataclasses.replace(terrain, heights=terrain.heights[lo[0]:hi[0], lo[1]:hi[1]],
-                                origin=tuple(np.asarray(terrain.origin) + lo * s))
-    spec = mujoco.MjSpec.from_file(str(go1_env.ASSET))
-    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
-                     builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, rgb1=[0.45, 0.6, 0.8],
-                     rgb2=[0.9, 0.93, 0.97], width=256, height=1536)
-    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=[0.72, 0.74, 0.76],
-                     rgb2=[0.58, 0.61, 0.64], width=256, height=256)
-    grid = spec.add_material(name="grid", texrepeat=[1.0, 1.0], texuniform=True)
-    grid.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
-    terrain_lib.add_heightfield(spec, strip)
-    spec.geom("terrain").material = "grid"
-    spec.geom("terrain").rgba = [1, 1, 1, 1]
-    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
-    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
-    spec.visual.quality.shadowsize = 1024  # software rendering: small shadow map, no multisampling
-    spec.visual.quality.offsamples = 0
-    model = spec.compile()
-    terrain_lib.write_heights(model, strip)
-    model.opt.timestep = cfg.sim_dt
-    return model
-
-
-def frame_qpos(qpos: np.ndarray, dt: float, fps: int, seconds: float) -> np.ndarray:
-    """qpos [T + 1, ...] every dt seconds -> [frames, ...] at fps, linearly interpolated (the
-    quaternion normalised), so that 50 Hz policy steps make an even 30 fps video."""
-    t = np.arange(int(round(seconds * fps))) / fps / dt
-    k = np.minimum(np.floor(t).astype(int), len(qpos) - 2)
-    w = np.clip(t - k, 0.0, 1.0).reshape((-1,) + (1,) * (qpos.ndim - 1))
-    out = (1 - w) * qpos[k] + w * qpos[k + 1]
-    out[..., 3:7] /= np.linalg.norm(out[..., 3:7], axis=-1, keepdims=True)
-    return out
-
-
-def overlay(image: np.ndarray, lines: list[tuple[str, tuple[int, int, int]]], font) -> np.ndarray:
-    """Text lines (text, colour) in a translucent box at the top left of an RGB frame, in place."""
-    from PIL import Image, ImageDraw
-
-    pad, step = font.size // 2, int(font.size * 1.3)
-    width = int(max(font.getlength(text) for text, _ in lines)) + 2 * pad
-    height = 2 * pad + step * len(lines)
-    box = image[:height, :width]
-    box[:] = (box * 0.45).astype(np.uint8)  # darken behind the text
-    img = Image.fromarray(box)
-    draw = ImageDraw.Draw(img)
-    for i, (text, colour) in enumerate(lines):
-        draw.text((pad, pad + i * step), text, font=font, fill=colour)
-    box[:] = np.asarray(img)
-    return image
-
-
 def distance(trace: dict, robot: int, k: int) -> float:
-    """evaluate.py's distance after policy step k: along +x from the start, frozen at the step
-    in which the episode ended (a fall, the time limit, the map's edge)."""
-    ended = np.flatnonzero(~trace["alive"][:, robot])
-    stop = min(k, ended[0]) if ended.size else k
-    return float(trace["qpos"][stop + 1, robot, 0] - trace["qpos"][0, robot, 0])
+    """evaluate.py's distance (route_distance) after policy step k: along +x from the start,
+    frozen at the step in which the episode ended (a fall, the time limit, the map's edge)."""
+    return float(route_distance(trace["qpos"][0, robot, 0], trace["qpos"][1:k + 2, robot, 0],
+                                trace["alive"][:k + 1, robot]))
 
 
 def panel_text(title: str, trace: dict, robot: int, k: int, dt: float) -> list:
@@ -311,17 +240,16 @@ def panel_text(title: str, trace: dict, robot: int, k: int, dt: float) -> list:
 
 
 def render_route(args: Args, cfg: EnvConfig, terrain, trace: dict) -> np.ndarray:
-    """Frames [n, height, 2 * width, 3] uint8: the dual layer left, the fixed command right."""
+    """Frames [n, height, 2 * width, 3] uint8: the dual layer left, the fixed command right, on
+    the strip of the map the route crosses (a draft scene: hundreds of frames)."""
     from PIL import ImageFont
 
-    model = render_model(cfg, terrain, trace["qpos"][:, :, :2].reshape(-1, 2))
+    model = render.scene(terrain, trace["qpos"][:, :, :2].reshape(-1, 2), draft=True)
     data = mujoco.MjData(model)
     renderer = mujoco.Renderer(model, args.height, args.width)
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.distance, cam.azimuth, cam.elevation = 2.4, 115.0, -18.0
+    cam = render.camera(2.4, 115.0, -18.0)
     dt = cfg.ctrl_dt
-    qpos = frame_qpos(trace["qpos"], dt, args.fps, args.seconds)  # [frames, 2, 19]
+    qpos = render.frame_qpos(trace["qpos"], dt, args.fps, args.seconds)  # [frames, 2, 19]
     titles = ("dual layer: selector + 4 experts", f"fixed {args.compare_speed} m/s command")
     font = ImageFont.load_default(size=max(10, args.height // 20))
     frames = np.empty((len(qpos), args.height, 2 * args.width, 3), np.uint8)
@@ -329,49 +257,27 @@ def render_route(args: Args, cfg: EnvConfig, terrain, trace: dict) -> np.ndarray
     for f, q in enumerate(qpos):
         k = min(int(f / args.fps / dt), len(trace["command"]) - 1)
         for r in range(2):
-            data.qpos[:] = q[r]
-            mujoco.mj_kinematics(model, data)
+            render.pose(model, data, q[r])
             lookat_z[r] += 0.1 * (q[r, 2] - lookat_z[r])  # follow the trunk's height smoothly
-            cam.lookat[:] = [q[r, 0], q[r, 1], lookat_z[r] - 0.1]
-            renderer.update_scene(data, cam)
-            frames[f, :, r * args.width:(r + 1) * args.width] = overlay(
-                renderer.render(), panel_text(titles[r], trace, r, k, dt), font)
+            image = render.draw(renderer, data, cam, [q[r, 0], q[r, 1], lookat_z[r] - 0.1])
+            frames[f, :, r * args.width:(r + 1) * args.width] = render.overlay(
+                image, panel_text(titles[r], trace, r, k, dt), font)
     renderer.close()
     return frames
 
 
-def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
-    import imageio.v2 as imageio
-
-    with warnings.catch_warnings():  # imageio starts ffmpeg by fork + exec, not a bare fork
-        warnings.filterwarnings("ignore", r"os\.fork\(\) was called", RuntimeWarning)
-        with imageio.get_writer(path, fps=fps, codec="libx264", quality=7,
-                                pixelformat="yuv420p", macro_block_size=8) as writer:
-            for frame in frames:
-                writer.append_data(frame)
-
-
-def write_gif(path: Path, frames: np.ndarray, args: Args) -> None:
-    """A short, small GIF (the README's) from the video's frames."""
-    import imageio.v2 as imageio
-    from PIL import Image
-
-    first = int(round(args.gif_start * args.fps))
-    last = min(first + int(round(args.gif_seconds * args.fps)), len(frames))
-    size = (args.gif_width, int(round(args.gif_width * frames.shape[1] / frames.shape[2])))
-    small = [np.asarray(Image.fromarray(frames[int(i)]).resize(size, Image.LANCZOS))
-             for i in np.arange(first, last, args.fps / args.gif_fps)]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, small, duration=1000 / args.gif_fps, loop=0)
-
-
-def video(args: Args) -> list[Path]:
+def setup(args: Args):
+    """(cfg, terrain, env, params, experts, selector) of the map of --map-seed."""
     cfg = env_config(args)
     terrain = terrain_lib.make_terrain(cfg.terrain)
     env = go1_env.Go1Env(cfg, terrain)
-    params = env.make_params(terrain)
-    experts, actor_hidden, selector = load_policies(args)
-    rollout = make_rollout(env, actor_hidden, selector, TIERS.index(args.compare_speed))
+    return (cfg, terrain, env, env.make_params(terrain), *load_policies(args))
+
+
+def video(args: Args) -> list[Path]:
+    """Each route's MP4 into --out-dir (and the first's GIF with --gif)."""
+    cfg, terrain, env, params, experts, selector = setup(args)
+    rollout = make_rollout(env, TIERS.index(args.compare_speed))
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -382,9 +288,10 @@ def video(args: Args) -> list[Path]:
         frames = render_route(args, cfg, terrain, trace)
         t2 = time.time()
         path = out / f"route{route}_map{args.map_seed}.mp4"
-        write_video(path, frames, args.fps)
+        render.write_video(path, frames, args.fps)
         if args.gif is not None and i == 0:
-            write_gif(Path(args.gif), frames, args)
+            render.write_gif(Path(args.gif), frames, args.fps, args.gif_start, args.gif_seconds,
+                             args.gif_fps, args.gif_width)
         last = len(trace["alive"]) - 1
         walked = [f"{distance(trace, r, last):.1f} m" + (", fell" if trace["fell"][-1, r] else "")
                   for r in range(2)]
@@ -406,14 +313,11 @@ def viewer(args: Args) -> None:
     import glfw  # the viewer's window library: its key codes
     import mujoco.viewer
 
-    cfg = env_config(args)
-    terrain = terrain_lib.make_terrain(cfg.terrain)
-    env = go1_env.Go1Env(cfg, terrain)
-    params = env.make_params(terrain)
-    experts, actor_hidden, selector = load_policies(args)
+    cfg, terrain, env, params, experts, selector = setup(args)
     model = env.mj_model_for(terrain)
     data = mujoco.MjData(model)
-    speeds = jnp.asarray(TIERS)
+    sel = selector.net
+    batch = lambda state: jax.tree.map(lambda x: x[None], state)  # noqa: E731  one robot, [1]
 
     route = args.routes[0]
     noise_key = jax.random.fold_in(jax.random.PRNGKey(args.noise_seed), route)
@@ -424,15 +328,12 @@ def viewer(args: Args) -> None:
 
     @jax.jit
     def choose(state):
-        obs = ddqn_speed.selector_obs(env, selector.look_ahead, params, state.obs, state.data.qpos)
-        q = ddqn_speed.q_values(selector.q_hidden, selector.params, selector.normalizer, obs)
-        return jnp.argmax(q)
+        return greedy_command(env, sel, params, batch(state))[0]
 
     @jax.jit
-    def policy_step(state, tier):
-        state = env.set_command(state, speeds[tier])
-        action = ddqn_speed.stacked_action(actor_hidden, experts, tier[None], state.obs[None])[0]
-        return env.step(params, state, action)
+    def policy_step(state, tier):  # the command `tier` and its expert, every step
+        new = dual_layer_step(env, params, experts, batch(state), tier[None], tier[None], True)
+        return jax.tree.map(lambda x: x[0], new)
 
     # set by the keys (digits and letters are the viewer's own): "fixed" is a tier index, or -1
     # for the selector; "tier" the running command's
@@ -458,7 +359,7 @@ def viewer(args: Args) -> None:
                 state, t, tier = restart(), 0, 0
                 mode["restart"] = False
             tick = time.time()
-            if t % selector.decision_steps == 0 or mode["fixed"] >= 0:
+            if t % sel.decision_steps == 0 or mode["fixed"] >= 0:
                 tier = int(choose(state)) if mode["fixed"] < 0 else mode["fixed"]
             mode["tier"] = tier
             state = policy_step(state, jnp.asarray(tier))
@@ -483,7 +384,7 @@ def main(args: Args) -> None:
             viewer(args)
         else:
             video(args)
-    except (EnvError, TerrainError, ddqn_speed.CheckpointError) as e:
+    except (EnvError, TerrainError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
 

@@ -75,8 +75,11 @@ def parse_cli(cls, argv: Optional[Sequence[str]] = None, **kwargs):
     except SystemExit as e:
         if not e.code:  # --help
             raise
-        lines = [line.strip("│╭╮╰╯ ") for line in box.getvalue().splitlines()[1:]]
-        text = lines[:next((i for i, line in enumerate(lines) if set(line) <= {"─"}), len(lines))]
+        # the box's frame drawn in Unicode, in ASCII, or (no terminal) as bare rules
+        lines = [line.strip("│╭╮╰╯|+ ") for line in box.getvalue().splitlines()[1:]]
+        rule = [bool(line) and set(line) <= {"─", "-"} for line in lines]
+        first = next((i for i, r in enumerate(rule) if not r), len(lines))
+        text = lines[first:next((i for i in range(first, len(lines)) if rule[i]), len(lines))]
         print(f"error: {' '.join(t for t in text if t) or 'invalid command line (see --help)'}",
               file=sys.stderr)
         raise SystemExit(2)

@@ -32,18 +32,21 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-import evaluate  # noqa: E402
 import go1_env  # noqa: E402
-import ppo_expert  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
+from dual_layer.policy import load_policy, policy_action  # noqa: E402
+from dual_layer.routes import own_terrain_start, report_env_config  # noqa: E402
+from dual_layer.run import parse_flags  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+
 
 @dataclass(frozen=True)
 class Args:
     """Count the touching contact slots per condim group while experts walk their own ground."""
 
-    experts: tuple[str, ...] = tuple(f"assets/experts/{s}/policy.msgpack" for s in terrain_lib.TIERS)
+    experts: tuple[str, ...] = tuple(f"assets/experts/{s}/policy.msgpack"
+                                     for s in terrain_lib.TIERS)
     """The experts' policy.msgpack files (a relative path not found from here is taken from the
     repository root)."""
     num_envs: int = 128
@@ -63,14 +66,13 @@ def slot_groups(env: go1_env.Go1Env, params: go1_env.EnvParams) -> dict[int, tup
     m = env.mj_model
     colliding = [g for g in range(m.ngeom) if m.geom_conaffinity[g]]
     dims = np.asarray(params.data0._impl.contact.dim)
-    return {int(d): (4 * sum(int(m.geom_condim[g]) == d for g in colliding), int((dims == d).sum()))
-            for d in sorted(set(dims.tolist()))}
+    return {int(d): (4 * sum(int(m.geom_condim[g]) == d for g in colliding),
+                     int((dims == d).sum())) for d in sorted(set(dims.tolist()))}
 
 
 def count_expert(path: str, args: Args) -> dict:
-    policy = ppo_expert.load_policy(path)
-    cfg = evaluate.report_env_config(policy.env_config, policy.tier, "train", args.seed,
-                                     args.randomize)
+    policy = load_policy(path)
+    cfg = report_env_config(policy.env_config, policy.tier, "train", args.seed, args.randomize)
     cfg = dataclasses.replace(cfg, auto_reset=True)
     terrain = terrain_lib.make_terrain(cfg.terrain)
     env = go1_env.Go1Env(cfg, terrain)
@@ -79,14 +81,13 @@ def count_expert(path: str, args: Args) -> dict:
 
     def start(k):
         k_start, k_reset = jax.random.split(k)
-        tile, yaw, vx = evaluate.own_terrain_start(env, params, k_start)
+        tile, yaw, vx = own_terrain_start(env, params, k_start)
         return env.reset_to(params, k_reset, tile, yaw, vx)
 
     @jax.jit
     def run(key, actor_params, normalizer):
         def body(state, _):
-            action = ppo_expert.policy_action(policy.actor_hidden, actor_params, normalizer,
-                                              state.obs)
+            action = policy_action(policy.actor_hidden, actor_params, normalizer, state.obs)
             state = jax.vmap(env.step, (None, 0, 0))(params, state, action)
             contact = state.data._impl.contact  # [robots, slots]
             touching = contact.dist < 0.0
@@ -122,24 +123,23 @@ def main(args: Args) -> None:
                   f"{100 * r['share'][d]:.1f}% | {holds} |")
 
 
+def found(path: str) -> str:
+    """`path`, or, if it is relative and not found from here, its place in the repository."""
+    return path if os.path.isfile(path) or os.path.isabs(path) else str(REPO / path)
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then the range checks and the files; a bad flag prints one line
     `error: ...` to stderr and exits 2, before any work."""
-    args = terrain_lib.parse_cli(Args, argv)
-    try:
-        go1_env.check_ranges(args)
+    def check(args: Args) -> None:
         if not args.experts:
             raise go1_env.EnvError("--experts needs at least one policy.msgpack")
-        found = tuple(p if os.path.isfile(p) or os.path.isabs(p) else str(REPO / p)
-                      for p in args.experts)
-        missing = [p for p, f in zip(args.experts, found) if not os.path.isfile(f)]
-        args = dataclasses.replace(args, experts=found)
+        missing = [p for p in args.experts if not os.path.isfile(found(p))]
         if missing:
             raise go1_env.EnvError(f"--experts: no such file: {', '.join(missing)}")
-    except go1_env.EnvError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    return args
+
+    args = parse_flags(Args, argv, check)
+    return dataclasses.replace(args, experts=tuple(found(p) for p in args.experts))
 
 
 if __name__ == "__main__":

@@ -4,12 +4,13 @@
 
 Needs only numpy, onnxruntime and mujoco: no JAX and nothing else from this repository but
 assets/go1.xml. It is the template to copy onto a robot computer. The files come from
-`python ppo_expert.py --export ...` (expert_<speed>.onnx + .json, one per expert) and
-`python ddqn_speed.py --export ...` (selector.onnx + .json); each .json sidecar lists what the
-graph expects: the observation layout and scales, the default joint pose, the action scale and
-clip, the PD gains, the torque limits and torque-speed curve, the joints' friction and armature,
-the rates and the height-scan points; the selector's gives its decision period and the points of
-its own look-ahead height scan.
+`python deploy/export_onnx.py assets/experts/*/policy.msgpack
+assets/selectors/four/selector.msgpack` (expert_<speed>.onnx + .json, one per expert, and
+selector.onnx + .json); each .json sidecar lists what the graph expects: the observation
+layout and scales, the default joint pose, the action scale and clip, the PD gains, the torque
+limits and torque-speed curve, the joints' friction and armature, the rates and the height-scan
+points; the selector's gives its decision period and the points of its own look-ahead height
+scan.
 
 What it does, in go1_env.py's and ddqn_speed.py's order (observation noise off):
   - every decision period (selector.json's decision_steps policy steps: 0.4 s for the shipped
@@ -152,7 +153,7 @@ class Spec:
 
 def read_sidecar(path: Path) -> dict:
     if not path.is_file():
-        raise DeployError(f"missing {path}: export it with ppo_expert.py / ddqn_speed.py --export")
+        raise DeployError(f"missing {path}: export it with deploy/export_onnx.py")
     return json.loads(path.read_text())
 
 
@@ -196,7 +197,7 @@ def load_export(export_dir, threads: int = 1):
     sel = read_sidecar(folder / "selector.json")
     if "look_ahead" not in sel:
         raise DeployError(f"{folder / 'selector.json'} has no look_ahead (the selector's own "
-                          "height scan): export it again with ddqn_speed.py --export")
+                          "height scan): export it again with deploy/export_onnx.py")
     trained = {float(t["speed"]): t["sha256"] for t in sel["trained_over"]}
     experts, robot = {}, None
     for speed in (float(s) for s in sel["experts"]):
@@ -320,7 +321,7 @@ def observe(spec: Spec, ground: Ground, qpos, qvel, command, last_action) -> np.
 
 
 def selector_obs(spec: Spec, ground: Ground, qpos, obs) -> np.ndarray:
-    """The selector's observation, float32 [235 + K] (ddqn_speed.selector_obs): the experts'
+    """The selector's observation, float32 [235 + K] (dual_layer.policy.selector_obs): the experts'
     observation obs [235], then its look-ahead scan, scale * height_scan at its K points."""
     scan = height_scan(ground, qpos, spec.look_ahead_points, spec.look_ahead_offset,
                        spec.look_ahead_clip)

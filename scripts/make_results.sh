@@ -5,18 +5,18 @@
 #   noise0    python evaluate.py --noise-level 0 --out results/noise0 --no-figure4
 #   full      python evaluate.py --difficulty 1 1 --out results/full_difficulty --no-figure4
 #   mujoco    python evaluate.py --engine mujoco --track-speed              -> results/mujoco/
-#   ablation  python evaluate.py --ablation                                 -> results/ablation/
+#   ablation  python scripts/ablation.py                                    -> results/ablation/
 # Every part adds `--variants NAME ...` for the selector variants installed in
-# assets/selectors/<name>/ (the names of ddqn_speed.SELECTOR_VARIANTS that scripts/train_all.sh
-# trains), so that each variant has its row in every table. results/h100/ is a GPU run this
-# script does not write (its command: docs/experiments.md, "Over 20 noise seeds").
+# assets/selectors/<name>/ (the names of dual_layer.policy.SELECTOR_VARIANTS that
+# scripts/train_all.sh trains), so that each variant has its row in every table; at the end
+# scripts/results_page.py rewrites results/README.md from every results file's meta. results/h100/
+# and results/gpu/ are GPU runs this script does not write (their commands: their meta).
 #   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all five, in this order)
 # --list prints the commands and runs nothing. The parts run one after another; each writes its
 # own files when it ends, so a part that fails leaves the others' files as they are: the script
 # stops there (exit 1, naming the part) and `scripts/make_results.sh PART ...` runs the rest.
-# Each table's json records its command, commit, date, device and wall time. On a 2-core CPU
-# (2026-12-21) the five parts took 80 minutes: table4 47 (the four experts' reports), noise0 5,
-# full 4, mujoco 8, ablation 15.
+# Each table's json records its command, commit, date, machine and wall time. On a 2-core CPU
+# the five parts take over an hour, most of it the four experts' reports of table4 and mujoco.
 # Exit status: 0 done; 1 a part failed; 2 bad input (nothing run).
 # Variables: PYTHON, the interpreter (default python3).
 set -uo pipefail
@@ -34,8 +34,8 @@ done
 
 variants=$(JAX_PLATFORMS=cpu "$PYTHON" -c '
 import sys; sys.path.insert(0, ".")
-import evaluate
-print(" ".join(evaluate.installed_variants()))') || exit 1
+from dual_layer.routes import installed_variants
+print(" ".join(installed_variants()))') || exit 1
 with_variants=${variants:+ --variants $variants}
 
 command_of() {
@@ -44,7 +44,7 @@ command_of() {
     noise0) echo "evaluate.py --noise-level 0 --out results/noise0 --no-figure4$with_variants" ;;
     full) echo "evaluate.py --difficulty 1 1 --out results/full_difficulty --no-figure4$with_variants" ;;
     mujoco) echo "evaluate.py --engine mujoco --track-speed$with_variants" ;;
-    ablation) echo "evaluate.py --ablation$with_variants" ;;
+    ablation) echo "scripts/ablation.py$with_variants" ;;
   esac
 }
 
@@ -67,5 +67,6 @@ for p in "${parts[@]}"; do
     exit 1
   fi
 done
+"$PYTHON" scripts/results_page.py || exit 1
 echo "=== done at commit $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
 printf '%s\n' "${summary[@]}"

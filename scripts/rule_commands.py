@@ -10,7 +10,7 @@ the two tiers; the matching expert drives it, as in method 6 (one rule keeps the
 every command instead, as method 5 does). The rules see the map's tile types, which the selector
 does not, so they bound what a selector that slows down on certain terrain types could gain with
 these experts. Same maps, routes, noise, rollout and distance measure as `evaluate.py`
-(`evaluate.make_rollout` with its `command_rule` hook).
+(`dual_layer.routes.make_rollout` with its `command_rule` hook).
 
     python scripts/rule_commands.py                 # the 10 evaluation maps, 7 routes each
     python scripts/rule_commands.py --seeds 1000 --routes 1
@@ -31,15 +31,15 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import ddqn_speed  # noqa: E402
-import evaluate  # noqa: E402
-import go1_env  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
+from dual_layer import routes  # noqa: E402
+from dual_layer import run as run_lib  # noqa: E402
+from dual_layer.policy import load_experts  # noqa: E402
 from go1_env import EnvError  # noqa: E402
+from terrain import TERRAIN_TYPES, TIERS  # noqa: E402
 
-TIERS = evaluate.TIERS
 HARD = "stepping, 0.5 m/s row"
-TYPES = list(evaluate.TERRAIN_TYPES) + [HARD]
+TYPES = list(TERRAIN_TYPES) + [HARD]
 FAST = {name: 3 for name in TYPES}  # tier index 3 = 3.5 m/s everywhere
 METHOD5_EXPERT = "the 2.5 m/s expert commanded 3.5 m/s everywhere (method 5's expert, no selector)"
 RULES = {
@@ -57,7 +57,7 @@ RULES = {
 }
 # rules whose robots keep one expert whatever the command, as method 5 does; the others run the
 # command's expert, as method 6 does
-ONE_EXPERT = {METHOD5_EXPERT: TIERS.index(2.5)}
+ONE_EXPERT = {METHOD5_EXPERT: TIERS.index(routes.METHOD5_EXPERT)}
 
 
 @dataclass(frozen=True)
@@ -92,21 +92,21 @@ def rule_columns(env, terrains):
     rows = np.stack([t.tile_tiers for t in terrains])
     columns = jnp.asarray(np.where((kinds == terrain_lib.STEPPING) & (rows == TIERS.index(0.5)),
                                    TYPES.index(HARD), kinds))
-    type_under = ddqn_speed.over_maps(env.tile_type_under, (None, 0))
+    type_under = routes.over_maps(env.tile_type_under, (None, 0))
     return lambda params, xy: type_under(params.replace(tile_types=columns), xy)
 
 
 def run(args: Args) -> dict:
-    experts, actor_hidden, _ = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    cfg = evaluate.eval_env_config(args.noise_level, args.difficulty)
-    env, params, terrains = evaluate.eval_maps(cfg, args.seeds)
+    experts, _ = load_experts(args.expert_dir, TIERS)
+    cfg = routes.eval_env_config(args.noise_level, args.difficulty)
+    env, params, terrains = routes.stacked_maps(cfg, args.seeds)
     # one robot per (rule, route); no fixed command and no selector: the rule's tier sets the
     # command and so the expert, as in method 6, except for the ONE_EXPERT rules
     rule = np.repeat(np.arange(len(RULES)), args.routes)
     expert = np.array([ONE_EXPERT.get(name, -1) for name in RULES])[rule]
-    plan = evaluate.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)),
-                         fixed=np.full(rule.size, -1), selector=np.full(rule.size, -1),
-                         expert=expert, every=np.ones_like(rule))
+    plan = routes.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)),
+                       fixed=np.full(rule.size, -1), selector=np.full(rule.size, -1),
+                       expert=expert, every=np.ones_like(rule))
     table = jnp.asarray([[r[name] for name in TYPES] for r in RULES.values()])  # [rules, types]
     column_under = rule_columns(env, terrains)
 
@@ -117,13 +117,13 @@ def run(args: Args) -> dict:
         return jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
 
     print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes"
-          f"{evaluate.difficulty_text(args.difficulty)}, {jax.devices()[0].platform}", flush=True)
+          f"{routes.difficulty_text(args.difficulty)}, {jax.devices()[0].platform}", flush=True)
     t = time.time()
-    (walk, trace), = evaluate.run_rollout(env, plan, params, experts, actor_hidden, {}, {},
-                                          chunks=5, command_rule=command_rule)
+    (walk, trace), = routes.run_rollout(env, plan, params, experts, {}, chunks=5,
+                                        command_rule=command_rule)
     fell = walk.fell
     # [maps, robots]
-    dist = evaluate.route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
+    dist = routes.route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
     out = {}
     for i, name in enumerate(RULES):
         per_map = dist[:, rule == i].mean(axis=1)
@@ -138,25 +138,22 @@ def run(args: Args) -> dict:
     return out
 
 
+def check_args(args: Args) -> None:
+    if not args.seeds:
+        raise EnvError("--seeds needs at least one value")
+    routes.check_difficulty(args.difficulty)
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse, then every range check; a bad flag prints one line `error: ...` to stderr
     and exits 2 (tyro's own code), before any work."""
-    args = terrain_lib.parse_cli(Args, argv)
-    try:
-        go1_env.check_ranges(args)
-        if not args.seeds:
-            raise EnvError("--seeds needs at least one value")
-        evaluate.check_difficulty(args.difficulty)
-    except EnvError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    return args
+    return run_lib.parse_flags(Args, argv, check_args)
 
 
 def main(args: Args) -> None:
     try:
         run(args)
-    except evaluate.CHECKPOINT_ERRORS as e:
+    except routes.CHECKPOINT_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(1)
 

@@ -5,28 +5,32 @@
 #   2. then the two selectors over them, `python ddqn_speed.py` and `python ddqn_speed.py
 #      --experts single`, side by side, into runs/ddqn_four and runs/ddqn_single, and installs
 #      what evaluate.py loads into assets/experts/<S>/ and assets/selectors/<four|single>/;
-#   3. then the selector variants (ddqn_speed.SELECTOR_VARIANTS: `python ddqn_speed.py <flags>`)
-#      side by side into runs/ddqn_<name>, installs each into assets/selectors/<name>/ and prints
-#      a table of each run's env steps, wall time and cards.
+#   3. then the selector variants (dual_layer.policy.SELECTOR_VARIANTS: `python ddqn_speed.py
+#      <flags>`) side by side into runs/ddqn_<name>, and installs each into
+#      assets/selectors/<name>/.
+# Every call that trains prints the table of the stages so far (GPU wall clock, env steps, env
+# steps/s, compile seconds, card) and writes it to $RUNS/train_all.md.
 #   usage: scripts/train_all.sh [CHUNK_S]      (seconds of training per call, 10..540, default 540)
 #          SHIPPED_EXPERTS=1 scripts/train_all.sh [CHUNK_S]   (step 3 alone: see SHIPPED_EXPERTS)
 # Each call trains the first unfinished stage for at most CHUNK_S seconds: each of its runs that
-# has not reached its end resumes its checkpoint.msgpack (or starts), and is stopped with SIGTERM
-# when the chunk ends (the trainers checkpoint within seconds); a finished run is skipped. Call it
+# has not reached its end (as `<trainer> ... --dry-run` says) resumes its checkpoint.msgpack (or
+# starts), and is stopped with SIGTERM when the chunk ends (the trainers checkpoint within
+# seconds); a finished run is skipped. Call it
 # again until it exits 0. A call takes CHUNK_S plus up to about a minute (checks, stop, packing).
 # Exit status: 0 all trained and installed; 3 the chunk ended with training left (call again);
 # 1 a trainer failed (the line names its log); 2 bad input (nothing started).
 # Variables (all optional):
 #   CHUNK_S        the chunk, if no argument is given
 #   RUNS           the run folders' parent (default runs): ppo_<S>, ddqn_<four|single>, experts/
-#                  (the selectors' copies of the experts), jax_cache/ and train_all.csv (one line
-#                  per chunk: date, stage, seconds, card, runs)
+#                  (the selectors' copies of the experts), jax_cache/ (JAX's compiled programs),
+#                  train_all.csv (one line per chunk: date, stage, seconds, card, runs) and
+#                  train_all.md (the stage table)
 #   INSTALL        where step 3 writes (default assets)
 #   EXPERT_ARGS    flags added to every expert's command line, SELECTOR_ARGS to every selector's,
 #                  e.g. small sizes and --allow-cpu to try the pipeline on a CPU; pass the same
 #                  ones on every call (a resume takes its settings from the command line)
 #   VARIANTS       the selector variants stage 3 trains and installs, names of
-#                  ddqn_speed.SELECTOR_VARIANTS separated by spaces (default: all of them), e.g.
+#                  dual_layer.policy.SELECTOR_VARIANTS separated by spaces (default: all), e.g.
 #                  VARIANTS="all look" to spend a short GPU budget on two
 #   SHIPPED_EXPERTS  1: train stage 3 only, the variants over the experts installed in
 #                  $INSTALL/experts/ (the shipped ones), and install only the variants (default 0)
@@ -34,8 +38,10 @@
 #   OUT            with it set, the light files of each run of the stage this call trained
 #                  (checkpoint.msgpack, its policy.msgpack or selector.msgpack, log.csv, curve.png,
 #                  choices.md/png, train.log: not the robots' envstate.msgpack) are packed into
-#                  $OUT/<run>.tar and train_all.csv copied there: unpack the tars into RUNS on
-#                  another machine to go on there.
+#                  $OUT/<run>.tar, the compile cache into $OUT/jax_cache.tar (with a checksum
+#                  manifest; left out over 16 MiB), train_all.csv and .md copied there: unpack
+#                  the tars into RUNS on another machine to go on there, the programs compiled.
+#                  A cache whose files differ from its manifest (a broken unpack) is refused.
 # Relative paths are taken from the repository root, where the script runs.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -68,80 +74,59 @@ export JAX_DEFAULT_MATMUL_PRECISION=highest \
        JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache PYTHONUNBUFFERED=1
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
 card=${card:-cpu}
+if [ -f "$RUNS/jax_cache/MANIFEST" ] && \
+   ! (cd "$RUNS/jax_cache" && sha256sum --quiet --check MANIFEST >/dev/null 2>&1); then
+  echo "error: $RUNS/jax_cache is half-written (its files differ from its MANIFEST): delete it," \
+       "or unpack jax_cache.tar into $RUNS again" >&2
+  exit 2
+fi
 
 helper() {
-  # `helper state NAME COMMAND ...`: "NAME start|resume|done" per run, from its files and the
-  # trainer's own parse_args (a bad flag: its one-line error, exit 2); `helper table`: the table.
-  JAX_PLATFORMS=cpu "$PYTHON" - "$RUNS" "$@" <<'PY'
-import csv, json, shlex, sys
+  # `helper variants`: each selector variant's name and flags; `helper table`: the stage table.
+  # Neither imports a trainer: what a run is to do comes from the trainer itself (--dry-run).
+  JAX_PLATFORMS=cpu JAX_COMPILATION_CACHE_DIR= "$PYTHON" - "$RUNS" "$card" "$@" <<'PY'
+import csv, json, re, sys
 from pathlib import Path
 sys.path.insert(0, ".")
-import ddqn_speed, ppo_expert
+from dual_layer.policy import SELECTOR_VARIANTS
+from dual_layer.run import read_blob
 
-runs, mode, rest = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
+runs, card, mode = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
 if mode == "variants":
-    for name, flags in ddqn_speed.SELECTOR_VARIANTS.items():
-        print(name, shlex.join(flags))
-elif mode == "state":
-    for name, command in zip(rest[::2], rest[1::2]):
-        script, *flags = shlex.split(command)
-        mod = ppo_expert if script == "ppo_expert.py" else ddqn_speed
-        light_name = "policy.msgpack" if mod is ppo_expert else "selector.msgpack"
-        # a finished run needs only its light file (and a selector its report), so that a later
-        # stage can go on from the light files alone; an unfinished one needs its checkpoint.
-        # Here only the run's state is read: a folder with a light file and no checkpoint is
-        # parsed as an --overwrite (never run as one), so that parse_args does not refuse it.
-        if "--out-dir" in flags and (Path(flags[flags.index("--out-dir") + 1]) / light_name).is_file():
-            flags = flags + ["--overwrite"]
-        args = mod.parse_args(flags)
-        light = args.run_dir / light_name
-        state = "start"
-        if light.is_file() or args.resume is not None:
-            try:
-                meta = json.loads(mod.read_blob(light)["meta"])
-            except mod.CheckpointError as e:
-                sys.exit(f"error: {e}")
-            end = args.num_iterations if mod is ppo_expert else args.iterations
-            report_due = (mod is ddqn_speed and args.report_episodes > 0
-                          and not (args.run_dir / "choices.md").is_file())
-            state = "resume" if meta["iteration"] < end or report_due else "done"
-            if state == "resume" and args.resume is None:
-                print(f"error: {light} is at iteration {meta['iteration']} of {end}, and there is "
-                      f"no checkpoint.msgpack beside it to go on from", file=sys.stderr)
-                sys.exit(2)
-        print(name, state)
-else:
-    print(f"\n{'stage':9s}  {'run':11s}  {'env steps':>13s}  {'runs':>4s}  {'wall s':>7s}  "
-          f"{'iterations s':>12s}  card")
-    variants = [f"ddqn_{name}" for name in ddqn_speed.SELECTOR_VARIANTS]
-    for stage, names, light in (("experts", [f"ppo_{s}" for s in ppo_expert.TIER_STEPS],
-                                 "policy.msgpack"),
-                                ("selectors", ["ddqn_four", "ddqn_single"], "selector.msgpack"),
-                                ("variants", variants, "selector.msgpack")):
-        for name in names:
-            if not (runs / name / light).is_file():
-                continue
-            meta = json.loads(ppo_expert.read_blob(runs / name / light)["meta"])
-            with open(runs / name / "log.csv") as f:
-                steps, busy = 0, 0.0  # seconds inside the iterations: env steps / SPS per row
-                for row in csv.DictReader(f):
-                    busy += (int(row["env_steps"]) - steps) / float(row["charts/SPS"])
-                    steps = int(row["env_steps"])
-            cards = " + ".join(dict.fromkeys(r["device"] for r in meta["runs"]))
-            print(f"{stage:9s}  {name:11s}  {meta['env_steps']:>13,d}  {len(meta['runs']):>4d}  "
-                  f"{meta['wall_time_s']:>7.0f}  {busy:>12.0f}  {cards}")
-    chunks = {}
-    if (runs / "train_all.csv").is_file():
-        for date, stage, seconds, card, names in csv.reader(open(runs / "train_all.csv")):
-            c = chunks.setdefault(stage, {"s": 0, "n": 0, "cards": {}})
-            c["s"], c["n"] = c["s"] + int(seconds), c["n"] + 1
-            c["cards"][card] = None
-    print("wall s: the run's wall clock over all its runs, start-up included (meta); iterations s:"
-          " time inside its iterations (log.csv).\nGPU wall clock per stage (train_all.csv; the"
-          " runs of a stage share the GPU): " + ", ".join(
-              f"{stage} {c['s']} s in {c['n']} chunk(s) on {' + '.join(c['cards'])}"
-              for stage, c in chunks.items())
-          + f"; total {sum(c['s'] for c in chunks.values())} s")
+    for name, flags in SELECTOR_VARIANTS.items():
+        print(name, " ".join(flags))
+    sys.exit()
+# the table: per stage its GPU wall clock over its chunks (train_all.csv; the runs of a chunk
+# share the GPU), env steps of its runs (their files' meta), env steps/s over that wall clock,
+# and compile seconds (per chunk the slowest run's "compiled one iteration in" line)
+chunks = {}
+if (runs / "train_all.csv").is_file():
+    for date, stage, seconds, chunk_card, names in csv.reader(open(runs / "train_all.csv")):
+        c = chunks.setdefault(stage, {"s": 0, "n": 0, "cards": {}, "runs": {}})
+        c["s"], c["n"] = c["s"] + int(seconds), c["n"] + 1
+        c["cards"][chunk_card] = None
+        c["runs"].update(dict.fromkeys(names.split()))
+rows = ["| stage | runs | chunks | GPU wall clock (s) | env steps | env steps/s | compile (s) "
+        "| card |", "|---|---|---|---|---|---|---|---|"]
+for stage, c in chunks.items():
+    steps, compile_s = 0, {}
+    for name in c["runs"]:
+        light = next((runs / name / f for f in ("policy.msgpack", "selector.msgpack")
+                      if (runs / name / f).is_file()), None)
+        steps += json.loads(read_blob(light)["meta"])["env_steps"] if light else 0
+        log = runs / name / "train.log"
+        parts = log.read_text().split("\n=== ") if log.is_file() else []
+        for k, part in enumerate(parts):  # one part per chunk of this run
+            found = re.findall(r"compiled one iteration in ([0-9.]+) s", part)
+            compile_s[k] = max(compile_s.get(k, 0.0), sum(map(float, found)))
+    rows.append(f"| {stage} | {' '.join(c['runs'])} | {c['n']} | {c['s']} | {steps:,} | "
+                f"{steps / max(c['s'], 1):,.0f} | {sum(compile_s.values()):.0f} | "
+                f"{' + '.join(c['cards'])} |")
+total = sum(c["s"] for c in chunks.values())
+text = (f"Training from {runs}, stage by stage (scripts/train_all.sh); GPU wall clock summed "
+        f"over the chunks, machine starts excluded: {total} s in all.\n\n" + "\n".join(rows) + "\n")
+(runs / "train_all.md").write_text(text)
+print("\n" + text + f"(written to {runs / 'train_all.md'})")
 PY
 }
 
@@ -178,12 +163,24 @@ commands() {  # each run's command line as it stands: resume or start
   done
 }
 
-todo() {  # $@ run names: those not finished (the helper's status on bad input)
-  local pairs=() r out
+todo() {  # $@ run names: those not finished, as each trainer's --dry-run says (side by side);
+  # a flag a trainer refuses: its one-line error and exit 2
+  local r rc tmp; tmp=$(mktemp -d)
   commands
-  for r in "$@"; do pairs+=("$r" "${cmd[$r]}"); done
-  out=$(helper state "${pairs[@]}") || return $?
-  echo "$out" | awk '$2 != "done" {print $1}'
+  declare -A pid
+  for r in "$@"; do
+    JAX_PLATFORMS=cpu JAX_COMPILATION_CACHE_DIR= "$PYTHON" ${cmd[$r]} --dry-run > "$tmp/$r" \
+      2> "$tmp/$r.err" &
+    pid[$r]=$!
+  done
+  for r in "$@"; do
+    wait "${pid[$r]}"; rc=$?
+    if [ $rc -ne 0 ]; then
+      grep -m 1 . "$tmp/$r.err" >&2; rm -rf "$tmp"; return 2
+    fi
+  done
+  for r in "$@"; do [ "$(tail -n 1 "$tmp/$r")" = done ] || echo "$r"; done
+  rm -rf "$tmp"
 }
 
 pack() {  # $@ the runs of the stage this call trained
@@ -196,7 +193,16 @@ pack() {  # $@ the runs of the stage this call trained
       $r/log.csv $r/curve.png $r/choices.md $r/choices.png $r/train.log 2>/dev/null)
     tar -cf "$OUT/$r.tar" -C "$RUNS" $files
   done
-  [ -f "$RUNS/train_all.csv" ] && cp "$RUNS/train_all.csv" "$OUT/"
+  for r in train_all.csv train_all.md; do [ -f "$RUNS/$r" ] && cp "$RUNS/$r" "$OUT/"; done
+  if [ -d "$RUNS/jax_cache" ]; then  # compiled programs, so that the next machine starts warm
+    (cd "$RUNS/jax_cache" && find . -type f ! -name MANIFEST -print0 | sort -z \
+       | xargs -0 -r sha256sum > MANIFEST)
+    tar -czf "$OUT/jax_cache.tar" -C "$RUNS" jax_cache
+    if [ "$(stat -c %s "$OUT/jax_cache.tar")" -gt $((16 * 2**20)) ]; then
+      echo "note: the compile cache packs to over 16 MiB; left out of $OUT"
+      rm -f "$OUT/jax_cache.tar"
+    fi
+  fi
   stat -c '%n %s' "$OUT"/* | awk '{printf "packed %s: %.1f MiB%s\n", $1, $2 / 2^20,
                                           ($2 > 16 * 2^20 ? " (over 16 MiB)" : "")}'
 }
@@ -270,6 +276,7 @@ run_stage() {  # $1 stage, then its runs: returns 0 if all were done before this
   left=$(todo "$@") || exit $?
   [ -z "$left" ] && return 0
   train "$stage" $left
+  helper table
   pack "$@"
   left=$(todo "$@") || exit $?
   if [ -n "$left" ]; then echo "not finished:" $left "(the next call goes on)"; exit 3; fi
@@ -298,4 +305,3 @@ run_stage variants $variant_runs || true
 [ "$shipped" = 1 ] || install
 install_selectors $variant_names
 echo "installed the variants into $INSTALL/selectors/<name>/"
-helper table

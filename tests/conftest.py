@@ -35,6 +35,12 @@ from typing import Callable, Optional
 
 # CPU only, and no device-count flags: a later test forces host devices in its own subprocess.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# evaluate.py adds XLA's deterministic GPU ops to XLA_FLAGS when imported (at collection); set
+# here before JAX starts, the flags of this process's compiler are those that its script
+# subprocesses (`cache_env`) start with, so that they load its compiled programs from the cache.
+if "xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
+                                                     "--xla_gpu_deterministic_ops=true")))
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -49,6 +55,16 @@ import go1_env  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
 
 DEVICE = jax.devices("cpu")[0]
+
+# The files whose compiles take longest first: with `-n 2 --dist loadfile` each worker takes the
+# next file when it is free, so a long file started last would run on alone.
+LONGEST_FIRST = ("test_ddqn.py", "test_ppo.py", "test_evaluate.py", "test_pipeline.py",
+                 "test_env.py", "test_play.py", "test_deploy.py", "test_engines.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
 
 
 def committed(tree):
@@ -251,10 +267,12 @@ def compile_cache(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="package")
 def cache_env(compile_cache) -> Callable[..., dict]:
-    """Environment for a script subprocess: CPU, the test run's compilation cache, no device-count
-    flags unless given (`cache_env(XLA_FLAGS=...)`), wide rich/tyro output."""
+    """Environment for a script subprocess: CPU, the test run's compilation cache and this
+    process's XLA_FLAGS (part of a cached program's key: importing evaluate.py at collection adds
+    one, so a subprocess without it would compile everything again), wide rich/tyro output;
+    `cache_env(XLA_FLAGS=...)` for other flags (a device count)."""
     def make(**extra) -> dict:
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env = dict(os.environ)
         env.update(JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(compile_cache), COLUMNS="200")
         env.update(extra)
         return env
@@ -304,7 +322,7 @@ def check_tier_error(result, out_dir: Path) -> None:
 
 # EnvConfig fields that the shipped policy files (assets/) predate, each with the value that the
 # code which trained them behaved as. A saved config without such a field loads with its default
-# (evaluate.env_config_from_dict), so that default must still be this value; retraining the
+# (dual_layer.routes.env_config_from_dict), so that default must still be this value; retraining the
 # shipped policies empties this table.
 PREDATED_ENV_FIELDS = {"edges_share": 0.0}
 

@@ -31,15 +31,22 @@ import pytest
 
 import ddqn_speed
 import go1_env
-import ppo_expert
 from conftest import check_tier_error, with_predated_fields
-from ddqn_speed import DECISION_STEPS, CheckpointError, expert_path
+from ddqn_speed import DECISION_STEPS
+from dual_layer import policy
+from dual_layer import run as run_lib
+from dual_layer.policy import expert_path, load_experts, load_selector
+from dual_layer.run import CheckpointError, read_blob, write_csv
 from go1_env import OBS_SIZE
 from terrain import TERRAIN_TYPES, TIERS
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = dict(num_envs=8, num_maps=2, iterations=2, updates_per_iteration=2, batch_size=16,
-            buffer_size=1000, q_hidden=(32, 32), report_episodes=8, learning_starts=1)
+            buffer_size=1000, q_hidden=(32, 32), report_episodes=8, learning_starts=1,
+            look_ahead_m=0.3, decision_steps=10, fall_penalty=5.0)
+"""A tiny run of a selector variant (a look-ahead scan of 9 points, 5 Hz, a price on falls), so
+that one compiled program serves every training test; the paper's window has tests of its own."""
+K = 9  # TINY's look-ahead points
 
 
 def tiny_flags(**changes) -> list[str]:
@@ -53,15 +60,15 @@ def expert_dir(tmp_path_factory) -> Path:
     """<dir>/<speed>/policy.msgpack: four random experts, each with its own weights and its own
     (non-trivial) observation normaliser."""
     d = tmp_path_factory.mktemp("experts")
-    actor, _ = ppo_expert.make_networks((32, 32), (32, 32))
+    actor = policy.MLP((32, 32), 12, out_scale=0.01)
     rng = np.random.default_rng(0)
     for k, speed in enumerate(TIERS):
         params = actor.init(jax.random.PRNGKey(100 + k), jnp.zeros((1, OBS_SIZE)))["params"]
         obs = rng.normal(k - 1.0, 1.0 + k, size=(64, OBS_SIZE)).astype(np.float32)
-        norm = ppo_expert.normalizer_update(ppo_expert.normalizer_init(), jnp.asarray(obs))
-        args = ppo_expert.Args(speed=speed, actor_hidden=(32, 32))
-        ppo_expert.save_policy(expert_path(d, speed), speed, (32, 32), params, norm,
-                               json.dumps(dataclasses.asdict(args)), {"runs": []})
+        norm = policy.normalizer_update(policy.normalizer_init(), jnp.asarray(obs))
+        env = dataclasses.asdict(go1_env.EnvConfig(tier=speed))
+        policy.save_policy(expert_path(d, speed), speed, (32, 32), params, norm,
+                           json.dumps({"env": env}), {"runs": []})
     return d
 
 
@@ -166,14 +173,14 @@ def test_eq4_reward():
 def test_normalizer_matches_numpy_over_batches():
     rng = np.random.default_rng(3)
     data = rng.normal(2.0, 3.0, size=(3, 50, OBS_SIZE)).astype(np.float32)
-    norm = ddqn_speed.normalizer_init()
+    norm = policy.normalizer_init()
     for batch in data:
-        norm = ddqn_speed.normalizer_update(norm, jnp.asarray(batch))
+        norm = policy.normalizer_update(norm, jnp.asarray(batch))
     flat = data.reshape(-1, OBS_SIZE)
     np.testing.assert_allclose(norm.mean, flat.mean(0), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(norm.var, flat.var(0), rtol=1e-3)
     x = jnp.asarray(flat[:4])
-    np.testing.assert_allclose(ddqn_speed.normalize(norm, x),
+    np.testing.assert_allclose(policy.normalize(norm, x),
                                np.clip((flat[:4] - norm.mean) / np.sqrt(norm.var + 1e-8), -10, 10),
                                rtol=1e-5, atol=1e-5)
 
@@ -181,20 +188,19 @@ def test_normalizer_matches_numpy_over_batches():
 # -- experts and the decision window -----------------------------------------------------------
 
 def test_stacked_action_is_each_robots_own_expert(expert_dir):
-    experts, hidden, files = ddqn_speed.load_experts(expert_dir, TIERS)
-    assert hidden == (32, 32) and [f["speed"] for f in files] == list(TIERS)
+    experts, files = load_experts(expert_dir, TIERS)
+    assert experts.hidden == (32, 32) and [f["speed"] for f in files] == list(TIERS)
     assert [f["sha256"] for f in files] == [sha256(expert_path(expert_dir, s)) for s in TIERS]
     assert jax.tree.leaves(experts.params)[0].shape[0] == 4  # a leading expert axis
     rng = np.random.default_rng(4)
     obs = jnp.asarray(rng.normal(1.0, 2.0, size=(6, OBS_SIZE)).astype(np.float32))
     which = jnp.array([0, 1, 2, 3, 1, 3])
-    got = ddqn_speed.stacked_action(hidden, experts, which, obs)
+    got = policy.expert_action(experts, which, obs)
     assert got.shape == (6, 12)
     direct = {}
     for k, speed in enumerate(TIERS):
-        p = ppo_expert.load_policy(expert_path(expert_dir, speed), expect_tier=speed)
-        direct[k] = np.asarray(ppo_expert.policy_action(p.actor_hidden, p.params, p.normalizer,
-                                                        obs))
+        p = policy.load_policy(expert_path(expert_dir, speed), expect_tier=speed)
+        direct[k] = np.asarray(policy.policy_action(p.actor_hidden, p.params, p.normalizer, obs))
     for i, k in enumerate(np.asarray(which)):
         np.testing.assert_allclose(got[i], direct[k][i], rtol=1e-5, atol=1e-7, err_msg=f"robot {i}")
     # the experts really differ, so a wrong row would show
@@ -211,32 +217,34 @@ class RecordingEnv:
         return getattr(self._env, name)
 
     def step(self, params, state, action):
-        jax.debug.callback(lambda n, vx: self.calls.append((int(n), float(vx))), state.step_count,
-                           state.command[0])
+        jax.debug.callback(lambda n, vx: self.calls.append((int(np.ravel(n)[0]),
+                                                            float(np.ravel(vx)[0]))),
+                           state.step_count, state.command[0])
         return self._env.step(params, state, action)
 
 
 def test_command_changes_only_at_decisions(expert_dir):
     args = ddqn_speed.Args(expert_dir=str(expert_dir))
     env, params = go1_env.make_env(args.env, seed=0)
-    experts, hidden, _ = ddqn_speed.load_experts(expert_dir, TIERS)
+    experts, _ = load_experts(expert_dir, TIERS)
     rec = RecordingEnv(env)
-    choices = jnp.array([1, 3])  # 1.5 m/s, then 3.5 m/s
+    choices = jnp.array([[1], [3]])  # one robot: 1.5 m/s, then 3.5 m/s
 
     @jax.jit
     def two_decisions(params, experts, key):
-        state = env.reset(params, key)
+        state = jax.tree.map(lambda x: x[None], env.reset(params, key))  # a map of one robot
 
         def decide(state, action):
-            start = state.data.qpos[:2], go1_env.yaw_of(state.data.qpos[3:7])
-            state, out = ddqn_speed.decision_window(rec, hidden, params, experts, state, action,
-                                                    None, args)
-            return state, (out, start)
+            start = state.data.qpos[0, :2], go1_env.yaw_of(state.data.qpos[0, 3:7])
+            state, out = ddqn_speed.decision_window(rec, params, experts, state, action, action,
+                                                    args)
+            return state, (jax.tree.map(lambda x: x[0], out), start)
 
         return jax.lax.scan(decide, state, choices)
 
     state, ((reward, next_obs, terminal, ended, speed), (xy0, yaw0)) = two_decisions(
         params, experts, jax.random.PRNGKey(0))
+    state = jax.tree.map(lambda x: x[0], state)
     jax.effects_barrier()
     calls = sorted(rec.calls)
     assert [n for n, _ in calls] == list(range(2 * DECISION_STEPS))  # 20 policy steps per decision
@@ -253,15 +261,15 @@ def test_command_changes_only_at_decisions(expert_dir):
 
 
 def test_look_ahead_points_lie_ahead_along_the_heading(expert_dir):
-    pts = ddqn_speed.look_ahead_points(0.3, 0.1, (-0.15, 0.0, 0.15))
+    pts = policy.look_ahead_points(0.3, 0.1, (-0.15, 0.0, 0.15))
     np.testing.assert_allclose(pts, [[x, y] for x in (0.1, 0.2, 0.3) for y in (-0.15, 0.0, 0.15)],
                                atol=1e-6)
-    assert ddqn_speed.look_ahead_points(0.0, 0.1, (0.0,)).shape == (0, 2)
+    assert policy.look_ahead_points(0.0, 0.1, (0.0,)).shape == (0, 2)
     assert ddqn_speed.Args(look_ahead_m=3.0).obs_size == OBS_SIZE + 90
     env, params = go1_env.make_env(ddqn_speed.Args().env, seed=0)
     state = env.reset(params, jax.random.PRNGKey(0))
     qpos = state.data.qpos.at[3:7].set(go1_env.yaw_quat(jnp.float32(np.pi / 2)))  # facing +y
-    obs = ddqn_speed.selector_obs(env, pts, params, state.obs, qpos)
+    obs = policy.selector_obs(env, pts, params, state.obs, qpos)
     assert obs.shape == (OBS_SIZE + 9,)
     np.testing.assert_array_equal(obs[:OBS_SIZE], state.obs)
     # point (x ahead, y left) of a robot facing +y lies at world (-y, +x) from the trunk
@@ -269,7 +277,7 @@ def test_look_ahead_points_lie_ahead_along_the_heading(expert_dir):
     ground = np.asarray(env.terrain_height(params, jnp.asarray(world)))
     want = np.clip(float(qpos[2]) - 0.5 - ground, -1.0, 1.0) * go1_env.OBS_SCALES["height"]
     np.testing.assert_allclose(obs[OBS_SIZE:], want, atol=1e-5)
-    assert ddqn_speed.selector_obs(env, pts[:0], params, state.obs, qpos) is state.obs
+    assert policy.selector_obs(env, pts[:0], params, state.obs, qpos) is state.obs
 
 
 def test_window_length_fall_penalty_and_next_observation(expert_dir):
@@ -278,7 +286,7 @@ def test_window_length_fall_penalty_and_next_observation(expert_dir):
     args = ddqn_speed.Args(expert_dir=str(expert_dir), decision_steps=10, look_ahead_m=0.2,
                            fall_penalty=4.0)
     env, params = go1_env.make_env(args.env, seed=0)
-    experts, hidden, _ = ddqn_speed.load_experts(expert_dir, TIERS)
+    experts, _ = load_experts(expert_dir, TIERS)
     rec = RecordingEnv(env)
     state = env.reset(params, jax.random.PRNGKey(1))
     upside_down = state.replace(data=state.data.replace(  # the trunk rolled over: it falls at once
@@ -286,8 +294,11 @@ def test_window_length_fall_penalty_and_next_observation(expert_dir):
 
     @jax.jit
     def both(params, experts, walk, fall):
-        run = lambda s: ddqn_speed.decision_window(  # noqa: E731
-            rec, hidden, params, experts, s, jnp.int32(2), None, args)
+        def run(s):  # one robot on its map
+            two = jnp.array([2])
+            s, out = ddqn_speed.decision_window(rec, params, experts,
+                                                jax.tree.map(lambda x: x[None], s), two, two, args)
+            return jax.tree.map(lambda x: x[0], (s, out))
         return run(walk), run(fall)
 
     (end, walked), (_, fell) = both(params, experts, state, upside_down)
@@ -296,7 +307,7 @@ def test_window_length_fall_penalty_and_next_observation(expert_dir):
     reward, next_obs, terminal, ended, _ = walked
     assert 0.0 < float(reward) <= 1.0 and float(terminal) == 0.0 and not bool(ended)
     assert next_obs.shape == (OBS_SIZE + 6,)
-    np.testing.assert_array_equal(next_obs, ddqn_speed.selector_obs(
+    np.testing.assert_array_equal(next_obs, policy.selector_obs(
         env, args.look_ahead_points, params, end.obs, end.data.qpos))
     reward, _, terminal, ended, _ = fell
     assert float(terminal) == 1.0 and bool(ended)
@@ -341,35 +352,26 @@ def test_end_to_end(ddqn_run, expert_dir):
     # the greedy report: every robot decides 25 times (every 20 steps of 0.02 s over 10 s)
     table = [line.split("|")[1:-1] for line in (out / "choices.md").read_text().splitlines()
              if line.startswith("| ") and "terrain type" not in line]
-    assert sum(int(row[1]) for row in table) == TINY["report_episodes"] * 25
+    assert sum(int(row[1]) for row in table) == TINY["report_episodes"] * 50  # 5 Hz
     for row in table:
         assert sum(float(c.strip().rstrip("%")) for c in row[2:6]) == pytest.approx(100.0, abs=0.3)
     assert [int(s.iteration) for s in ddqn_run.states] == [1, 2]  # a checkpoint per iteration
-    assert "done: 8,000 env steps" in ddqn_run.stdout
+    assert "done at iteration 2/2: 8,000 env steps" in ddqn_run.stdout
     resume = [line for line in ddqn_run.stdout.splitlines() if line.startswith("resume")]
     assert len(resume) == 1 and f"--resume {out / 'checkpoint.msgpack'}" in resume[0]
 
 
-def test_a_variant_trains_and_its_file_describes_it(expert_dir, tmp_path, run_train):
-    """A look-ahead, 5 Hz, fall-priced selector: 50 decisions per episode, a 244-wide Q-network
-    input, and a selector file that says so."""
-    args = ddqn_speed.Args(**{**TINY, "iterations": 1, "learning_starts": 0}, look_ahead_m=0.3,
-                           decision_steps=10, fall_penalty=5.0, expert_dir=str(expert_dir),
-                           out_dir=str(tmp_path / "run"))
-    record = []
-    run_train(ddqn_speed, args, record)
-    ts = record[-1]
-    assert ts.replay.obs.shape[1] == OBS_SIZE + 9 and int(ts.replay.size) == 8 * 50
-    assert ts.normalizer.mean.shape == (OBS_SIZE + 9,)
-    row = next(csv.DictReader(open(tmp_path / "run" / "log.csv")))
-    assert int(row["env_steps"]) == 8 * 500 and np.isfinite(float(row["losses/td_loss"]))
-    table = [line.split("|")[1:-1] for line in (tmp_path / "run" / "choices.md").read_text()
-             .splitlines() if line.startswith("| ") and "terrain type" not in line]
-    assert sum(int(r[1]) for r in table) == TINY["report_episodes"] * 50
-    sel = ddqn_speed.load_selector(tmp_path / "run" / "selector.msgpack")
+def test_the_variant_run_sees_its_look_ahead_and_decides_at_5_hz(ddqn_run):
+    """TINY's look-ahead, 5 Hz, fall-priced selector: 50 decisions per episode, a 244-wide
+    Q-network input, and a selector file that says so."""
+    ts, out = ddqn_run.states[-1], ddqn_run.out
+    assert ts.replay.obs.shape[1] == OBS_SIZE + K and int(ts.replay.size) == 2 * 8 * 50
+    assert ts.normalizer.mean.shape == (OBS_SIZE + K,)
+    assert np.abs(np.asarray(ts.replay.obs[:8, OBS_SIZE:])).max() > 0  # the scan is filled in
+    sel = load_selector(out / "selector.msgpack")
     assert sel.decision_steps == 10
-    np.testing.assert_allclose(sel.look_ahead, args.look_ahead_points)
-    assert sel.params["Dense_0"]["kernel"].shape == (OBS_SIZE + 9, 32)
+    np.testing.assert_allclose(sel.look_ahead, ddqn_run.args.look_ahead_points)
+    assert sel.params["Dense_0"]["kernel"].shape == (OBS_SIZE + K, 32)
 
 
 def test_selector_episodes_draw_their_noise_level(ddqn_run):
@@ -386,7 +388,7 @@ def test_selector_file_alone_gives_identical_q_values(ddqn_run, expert_dir, tmp_
     assert float(ts.normalizer.count) > 100  # fitted to the rollouts: part of what is compared
     alone = tmp_path / "selector.msgpack"
     shutil.copy(ddqn_run.out / "selector.msgpack", alone)  # nothing else beside it
-    sel = ddqn_speed.load_selector(alone)
+    sel = load_selector(alone)
     assert sel.q_hidden == (32, 32) and sel.speeds == TIERS
     assert sel.trained_over == [{"speed": s, "sha256": sha256(expert_path(expert_dir, s))}
                                 for s in TIERS]
@@ -394,21 +396,21 @@ def test_selector_file_alone_gives_identical_q_values(ddqn_run, expert_dir, tmp_
     assert sel.meta["iteration"] == 2 and sel.meta["env_steps"] == 8000
     assert sel.meta["map_seeds"] == [0, 1]
     (run,) = sel.meta["runs"]
-    assert run["command"] == ddqn_speed.command_line(ddqn_run.args) and run["device"] == "cpu"
+    assert run["command"] == ddqn_speed.command_line(ddqn_run.args) and run["device"] == run_lib.machine()
     assert re.fullmatch(r"[0-9a-f]{7,40}(-dirty)?|unknown", run["commit"])
     assert run["wall_time_s"] == sel.meta["wall_time_s"] > 0
     assert alone.stat().st_size < 100_000  # the light file: Q-network and normaliser only
     rng = np.random.default_rng(5)
-    obs = np.concatenate([np.asarray(ts.env_state.obs).reshape(-1, OBS_SIZE),
-                          rng.normal(size=(4, OBS_SIZE))]).astype(np.float32)
-    want = ddqn_speed.QNetwork((32, 32)).apply({"params": ts.q_params},
-                                               ddqn_speed.normalize(ts.normalizer, obs))
-    got = ddqn_speed.q_values(sel.q_hidden, sel.params, sel.normalizer, jnp.asarray(obs))
+    obs = np.concatenate([np.asarray(ts.replay.obs[:8]),
+                          rng.normal(size=(4, OBS_SIZE + K))]).astype(np.float32)
+    want = policy.MLP((32, 32), 4).apply({"params": ts.q_params},
+                                         policy.normalize(ts.normalizer, obs))
+    got = policy.q_values(sel.q_hidden, sel.params, sel.normalizer, jnp.asarray(obs))
     assert got.shape == (12, 4)
     np.testing.assert_array_equal(got, want)
     assert float(jnp.std(got)) > 0
     # fused: the last bits may differ, by float32 rounding of sums of terms of order 1
-    jitted = jax.jit(ddqn_speed.q_values, static_argnums=0)
+    jitted = jax.jit(policy.q_values, static_argnums=0)
     np.testing.assert_allclose(jitted(sel.q_hidden, sel.params, sel.normalizer, jnp.asarray(obs)),
                                want, rtol=1e-5, atol=1e-5)
 
@@ -423,14 +425,14 @@ def test_wrong_or_corrupt_selector_files_are_refused(ddqn_run, expert_dir, tmp_p
     for name, (data, message) in cases.items():
         (tmp_path / name).write_bytes(data)
         with pytest.raises(CheckpointError, match=message):
-            ddqn_speed.load_selector(tmp_path / name)
+            load_selector(tmp_path / name)
     with pytest.raises(CheckpointError, match="is a training checkpoint .*selector.msgpack"):
-        ddqn_speed.load_selector(ddqn_run.out / "checkpoint.msgpack")
+        load_selector(ddqn_run.out / "checkpoint.msgpack")
     with pytest.raises(CheckpointError, match="is not a selector file: it is of format "
                                               "'dual-layer-go1/ppo-expert-policy"):
-        ddqn_speed.load_selector(expert_path(expert_dir, 0.5))
+        load_selector(expert_path(expert_dir, 0.5))
     with pytest.raises(CheckpointError, match="no file at"):
-        ddqn_speed.load_selector(tmp_path / "missing.msgpack")
+        load_selector(tmp_path / "missing.msgpack")
 
 
 def test_resume_continues_exactly(ddqn_run, tmp_path, run_train):
@@ -439,17 +441,18 @@ def test_resume_continues_exactly(ddqn_run, tmp_path, run_train):
     log keeps the rows before the checkpoint only."""
     first, second = ddqn_run.states
     out = tmp_path / "resumed"
-    sel = ddqn_speed.load_selector(ddqn_run.out / "selector.msgpack")
+    sel = load_selector(ddqn_run.out / "selector.msgpack")
     meta = {**sel.meta, "iteration": 1, "env_steps": 4000}
     ddqn_speed.save_checkpoint(out / "checkpoint.msgpack", ddqn_run.args, first, sel.trained_over,
                                meta)
     rows = list(csv.DictReader(open(ddqn_run.out / "log.csv")))
-    ddqn_speed.write_csv(out / "log.csv", rows)  # row 1 came after the checkpoint: dropped
+    write_csv(out / "log.csv", rows)  # row 1 came after the checkpoint: dropped
     args = dataclasses.replace(ddqn_run.args, resume=str(out / "checkpoint.msgpack"), out_dir=None,
                                overwrite=False, report_episodes=0)
     record = []
     stdout = run_train(ddqn_speed, args, record)
-    assert "resumed" in stdout and [int(s.iteration) for s in record] == [2]
+    assert "initial state ready: iteration 1" in stdout
+    assert [int(s.iteration) for s in record] == [2]
     for field in ("q_params", "target_params", "opt_state", "normalizer", "replay", "key",
                   "ep_return", "updates"):
         got = jax.tree.leaves(getattr(record[0], field))
@@ -460,7 +463,7 @@ def test_resume_continues_exactly(ddqn_run, tmp_path, run_train):
     resumed = list(csv.DictReader(open(out / "log.csv")))
     assert [r["iteration"] for r in resumed] == ["0", "1"] and resumed[0] == rows[0]
     assert resumed[1]["charts/episodic_return"] == rows[1]["charts/episodic_return"]
-    meta = ddqn_speed.load_selector(out / "selector.msgpack").meta
+    meta = load_selector(out / "selector.msgpack").meta
     first, second = meta["runs"]
     assert "--resume" in second["command"] and "--resume" not in first["command"]
     assert meta["wall_time_s"] == pytest.approx(first["wall_time_s"] + second["wall_time_s"], abs=0.11)
@@ -471,7 +474,7 @@ def test_resume_without_the_robots_starts_fresh_episodes(ddqn_run, tmp_path, run
     optimiser and replay go on from the checkpoint."""
     first, _ = ddqn_run.states
     out = tmp_path / "moved"
-    sel = ddqn_speed.load_selector(ddqn_run.out / "selector.msgpack")
+    sel = load_selector(ddqn_run.out / "selector.msgpack")
     ddqn_speed.save_checkpoint(out / "checkpoint.msgpack", ddqn_run.args, first, sel.trained_over,
                                {**sel.meta, "iteration": 1, "env_steps": 4000})
     (out / "envstate.msgpack").unlink()
@@ -481,12 +484,12 @@ def test_resume_without_the_robots_starts_fresh_episodes(ddqn_run, tmp_path, run
     stdout = run_train(ddqn_speed, args, record)
     assert "note: no envstate.msgpack of this iteration" in stdout
     assert [int(s.iteration) for s in record] == [2] and (out / "envstate.msgpack").is_file()
-    assert int(record[0].replay.size) == int(first.replay.size) + 8 * 25
+    assert int(record[0].replay.size) == int(first.replay.size) + 8 * 50
 
 
 def test_resume_refuses_other_settings_or_experts(ddqn_run, expert_dir, tmp_path):
     ckpt = ddqn_run.out / "checkpoint.msgpack"
-    _, _, files = ddqn_speed.load_experts(expert_dir, TIERS)
+    _, files = load_experts(expert_dir, TIERS)
     other = dataclasses.replace(ddqn_run.args, num_envs=16, seed=3)
     with pytest.raises(CheckpointError,
                        match=r"--num-envs 8 \(this run: 16\), --seed 1 \(this run: 3\)"):
@@ -562,22 +565,22 @@ def stopped_within(proc, seconds: float) -> float:
 
 def test_sigterm_inside_a_long_call_writes_the_initial_state(expert_dir, tmp_path, cache_env,
                                                              ddqn_run):
-    """The signal comes while the first iteration compiles (minutes on CPU): within STOP_WAIT_S
+    """The signal comes while the first iteration compiles (minutes on CPU): within STOP_GRACE_S
     the run writes its initial state, says how to resume, and exits."""
     out = tmp_path / "run"
     proc, lines = start_script(out, tiny_flags(batch_size=8) + ["--expert-dir", str(expert_dir)],
                                cache_env())
-    wait_for_line(proc, lines, "compiling one training iteration")
+    wait_for_line(proc, lines, "initial state ready: iteration 0")
     time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
     took = stopped_within(proc, 10)
     text = "".join(lines)
     assert proc.returncode == 0 and took < 10, text
-    assert (f"stopped by signal 15 inside a running step; checkpoint {out / 'checkpoint.msgpack'} "
-            "(iteration 0)") in text, text
+    assert "stopped by signal 15 at iteration 0/2: 0 env steps" in text, text
+    assert f"wrote checkpoint.msgpack, envstate.msgpack, selector.msgpack in {out}" in text, text
     assert f"--resume {out / 'checkpoint.msgpack'}" in text
-    assert ddqn_speed.read_blob(out / "checkpoint.msgpack")["iteration"] == 0
-    assert ddqn_speed.load_selector(out / "selector.msgpack").meta["iteration"] == 0
+    assert read_blob(out / "checkpoint.msgpack")["iteration"] == 0
+    assert load_selector(out / "selector.msgpack").meta["iteration"] == 0
     assert not list(out.glob("*.tmp"))
 
 
@@ -587,22 +590,22 @@ def test_sigterm_between_iterations_checkpoints_and_stops(expert_dir, tmp_path, 
     iteration stops the run at the next checkpoint, without the greedy report."""
     out = tmp_path / "run"
     proc, lines = start_script(out, tiny_flags() + ["--expert-dir", str(expert_dir)], cache_env())
-    wait_for_line(proc, lines, "it    1/2")
+    wait_for_line(proc, lines, "it     1/2")
     proc.send_signal(signal.SIGTERM)
     took = stopped_within(proc, 10)
     text = "".join(lines)
     assert proc.returncode == 0 and took < 10, text
     assert "stopped by signal 15" in text
-    iteration = ddqn_speed.read_blob(out / "checkpoint.msgpack")["iteration"]
-    assert iteration in (1, 2) and f"(iteration {iteration})" in text, text
-    assert ddqn_speed.load_selector(out / "selector.msgpack").meta["iteration"] == iteration
+    iteration = read_blob(out / "checkpoint.msgpack")["iteration"]
+    assert iteration in (1, 2) and f"at iteration {iteration}/2" in text, text
+    assert load_selector(out / "selector.msgpack").meta["iteration"] == iteration
     assert not (out / "choices.md").exists()
 
 
 def test_second_signal_exits_at_once(expert_dir, tmp_path, cache_env):
     out = tmp_path / "run"
     proc, lines = start_script(out, tiny_flags() + ["--expert-dir", str(expert_dir)], cache_env())
-    wait_for_line(proc, lines, "building 2 training maps")
+    wait_for_line(proc, lines, "DDQN selector over")
     proc.send_signal(signal.SIGTERM)
     wait_for_line(proc, lines, "signal 15: checkpointing", timeout=5)
     proc.send_signal(signal.SIGTERM)
@@ -620,23 +623,26 @@ def test_shipped_selectors_are_the_recipes_over_the_shipped_experts():
     shipped in assets/experts, and its saved Args are its kind's recipe (`python ddqn_speed.py`,
     `python ddqn_speed.py --experts single`; a variant folder's: `python ddqn_speed.py` with its
     SELECTOR_VARIANTS flags), host settings aside, run to its end."""
-    _, _, files = ddqn_speed.load_experts(REPO / "assets" / "experts", TIERS)
-    plain = lambda d: {k: v for k, v in d.items() if k not in ddqn_speed.HOST_FIELDS}  # noqa: E731
+    _, files = load_experts(REPO / "assets" / "experts", TIERS)
+    # the recipe's settings, host settings aside (a file may hold settings since removed)
+    plain = lambda d, keys: {k: d.get(k) for k in keys if k not in ddqn_speed.HOST_FIELDS}  # noqa: E731
     folders = sorted(p.name for p in (REPO / "assets" / "selectors").iterdir() if p.is_dir())
-    assert set(folders) <= {"four", "single", *ddqn_speed.SELECTOR_VARIANTS}, folders
+    assert set(folders) <= {"four", "single", *policy.SELECTOR_VARIANTS}, folders
     assert {"four", "single"} <= set(folders)
     for name in folders:
-        if name in ddqn_speed.SELECTOR_VARIANTS:
+        if name in policy.SELECTOR_VARIANTS:
             recipe = dataclasses.replace(
-                ddqn_speed.parse_args(list(ddqn_speed.SELECTOR_VARIANTS[name])), out_dir=None)
+                ddqn_speed.parse_args([*policy.SELECTOR_VARIANTS[name], "--allow-cpu"]),
+                out_dir=None)
         else:
             recipe = ddqn_speed.recipe(name)
         path = REPO / "assets" / "selectors" / name / "selector.msgpack"
-        sel = ddqn_speed.load_selector(path)
-        assert sel.speeds == recipe.speeds and ddqn_speed.same_experts(sel.trained_over, files)
-        saved = json.loads(ddqn_speed.read_blob(path)["args"])
+        sel = load_selector(path)
+        assert sel.speeds == recipe.speeds and policy.same_experts(sel.trained_over, files)
+        saved = json.loads(read_blob(path)["args"])
         saved["env"] = with_predated_fields(saved["env"], recipe.env)
-        assert plain(saved) == plain(json.loads(json.dumps(dataclasses.asdict(recipe)))), name
+        want = json.loads(json.dumps(dataclasses.asdict(recipe)))
+        assert plain(saved, want) == plain(want, want), name
         assert sel.meta["iteration"] == recipe.iterations == 40, name
         if name in ("four", "single"):
             assert sel.meta["env_steps"] == 81_920_000
@@ -683,8 +689,8 @@ def test_each_selector_kind_defaults_to_its_recipe(tmp_path):
     (["--decision-steps", "600"], "error: --decision-steps 600 must lie in [2, 500]"),
     (["--decision-steps", "6"], "error: --decision-steps 6 must be even (Eq. 4 takes the "
                                 "window's halves) and divide the episode's 500"),
-    (["--look-ahead-m", "0.05"], "error: --look-ahead-m 0.05 is shorter than one"),
-    (["--look-ahead-m", "1", "--look-ahead-lines"], "error: --look-ahead-lines needs at least"),
+    (["--look-ahead-m", "0.05"], "error: --look-ahead-m 0.05 is shorter than the scan's spacing"),
+    (["--look-ahead-lines", "0.0"], "error: Unrecognized options: --look-ahead-lines, 0.0"),
     (["--fall-penalty", "-1"], "error: --fall-penalty -1.0 must lie in [0, 1000]"),
 ])
 def test_bad_flags_exit_2_with_one_line(argv, message, capsys):
@@ -713,7 +719,7 @@ def test_expert_of_another_tier_is_refused(expert_dir, tmp_path, capsys):
     assert code == 2
     assert err == [f"error: {bad}/0.5/policy.msgpack is the 1.5 m/s expert, expected the 0.5 "
                    "m/s one"]
-    ddqn_speed.load_experts(bad, (1.5, 2.5, 3.5))  # the others still load
+    load_experts(bad, (1.5, 2.5, 3.5))  # the others still load
 
 
 def test_cli_unknown_expert_speed_fails_cleanly(tmp_path, capsys):

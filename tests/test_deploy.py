@@ -1,10 +1,12 @@
-"""The ONNX export (ppo_expert.py / ddqn_speed.py --export) and deploy/run_onnx.py, the runner that
-needs no JAX: the graphs reproduce the JAX networks, the runner's numpy observation is go1_env's
-and its selector observation ddqn_speed's (with a look-ahead scan too), its controller takes a
-rollout's decisions and actions, and it walks in plain MuJoCo."""
+"""The ONNX export (deploy/export_onnx.py) and deploy/run_onnx.py, the runner that needs no JAX:
+the export tells experts from selectors and refuses other files in one line, the graphs
+reproduce the JAX networks, the runner's numpy observation is go1_env's and its selector
+observation dual_layer.policy's (with a look-ahead scan too), its controller takes a rollout's
+decisions and actions, and it walks in plain MuJoCo."""
 
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -16,11 +18,11 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-import ddqn_speed
 import go1_env
-import ppo_expert
 from conftest import REPO
-from deploy import run_onnx
+from deploy import export_onnx, run_onnx
+from dual_layer import policy, routes
+from dual_layer.run import file_sha256, write_blob
 from terrain import TIERS
 
 EXPERTS = REPO / "assets" / "experts"
@@ -36,9 +38,9 @@ FIELDS = ("obs", "qpos", "qvel", "command", "last_action", "action", "choice", "
 def export_dir(tmp_path_factory):
     """The four shipped experts and the four-expert selector, exported."""
     out = tmp_path_factory.mktemp("export")
-    for speed in TIERS:
-        ppo_expert.export_onnx(EXPERTS / f"{speed}" / "policy.msgpack", out)
-    ddqn_speed.export_onnx(SELECTOR, out)
+    written = export_onnx.export([*(str(EXPERTS / f"{s}" / "policy.msgpack") for s in TIERS),
+                                  str(SELECTOR)], out)
+    assert [p.name for p in written] == [f"expert_{s}.onnx" for s in TIERS] + ["selector.onnx"]
     return out
 
 
@@ -50,14 +52,16 @@ def look_ahead_export(export_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("look_ahead")
     for path in export_dir.glob("expert_*"):
         shutil.copy(path, out)
-    args = ddqn_speed.Args(look_ahead_m=1.2, look_ahead_spacing_m=0.2, decision_steps=10,
-                           q_hidden=(8,))
-    q_params = ddqn_speed.QNetwork(args.q_hidden).init(
-        jax.random.key(0), jnp.zeros((1, args.obs_size)))["params"]
+    points = policy.look_ahead_points(1.2, 0.2, (-0.15, 0.0, 0.15))
+    obs_size = go1_env.OBS_SIZE + len(points)
+    q_params = policy.MLP((8,), len(TIERS)).init(jax.random.key(0),
+                                                 jnp.zeros((1, obs_size)))["params"]
+    shipped = policy.load_selector(SELECTOR)
     path = out / "selector.msgpack"
-    ddqn_speed.save_selector(path, args, q_params, ddqn_speed.normalizer_init(args.obs_size),
-                             ddqn_speed.load_selector(SELECTOR).trained_over, {})
-    ddqn_speed.export_onnx(path, out)
+    policy.save_selector(path, policy.selector_description(obs_size, points, 10, (8,)), TIERS,
+                         q_params, policy.normalizer_init(obs_size), shipped.trained_over,
+                         json.dumps({"env": shipped.env_config}), {})
+    export_onnx.export([str(path)], out)
     return out, path
 
 
@@ -68,11 +72,11 @@ def recorded(eval_env):
     the speed command and with it the expert. Per step, [T, N, ...]: obs (after the command is
     set), the qpos, qvel, command and last_action it was built from, the action taken, the
     command's tier index and whether the episode ended in that step."""
-    experts, hidden, _ = ddqn_speed.load_experts(EXPERTS, TIERS)
-    sel = ddqn_speed.load_selector(SELECTOR)
+    experts, _ = policy.load_experts(EXPERTS, TIERS)
+    sel = policy.load_selector(SELECTOR)
     choose = jax.jit(lambda obs: jnp.argmax(
-        ddqn_speed.q_values(sel.q_hidden, sel.params, sel.normalizer, obs), axis=-1))
-    act = jax.jit(lambda which, obs: ddqn_speed.stacked_action(hidden, experts, which, obs))
+        policy.q_values(sel.q_hidden, sel.params, sel.normalizer, obs), axis=-1))
+    act = jax.jit(lambda which, obs: policy.expert_action(experts, which, obs))
     tiles = jnp.array([[0, j] for j in range(7)] + [[3, 3]], jnp.int32)
     keys = jax.random.split(jax.random.key(5), N)
     state = eval_env.reset_to(eval_env.params, keys, tiles, HEADINGS, jnp.zeros(N))
@@ -111,8 +115,8 @@ def test_onnx_expert_matches_jax(export_dir, recorded):
     obs = recorded["obs"].reshape(-1, go1_env.OBS_SIZE)
     assert obs.shape == (1000, go1_env.OBS_SIZE)
     for speed in TIERS:
-        p = ppo_expert.load_policy(EXPERTS / f"{speed}" / "policy.msgpack")
-        want = np.asarray(ppo_expert.policy_action(p.actor_hidden, p.params, p.normalizer, obs))
+        p = policy.load_policy(EXPERTS / f"{speed}" / "policy.msgpack")
+        want = np.asarray(policy.policy_action(p.actor_hidden, p.params, p.normalizer, obs))
         graph = ort.InferenceSession(str(export_dir / f"expert_{speed}.onnx"))
         got = graph.run(None, {"obs": obs})[0]
         assert got.shape == (1000, go1_env.NUM_ACTIONS)
@@ -121,8 +125,8 @@ def test_onnx_expert_matches_jax(export_dir, recorded):
 
 def test_onnx_selector_matches_jax(export_dir, recorded):
     obs = recorded["obs"].reshape(-1, go1_env.OBS_SIZE)
-    sel = ddqn_speed.load_selector(SELECTOR)
-    want = np.asarray(ddqn_speed.q_values(sel.q_hidden, sel.params, sel.normalizer, obs))
+    sel = policy.load_selector(SELECTOR)
+    want = np.asarray(policy.q_values(sel.q_hidden, sel.params, sel.normalizer, obs))
     got = ort.InferenceSession(str(export_dir / "selector.onnx")).run(None, {"obs": obs})[0]
     assert got.shape == (1000, len(TIERS))
     # float32 sums of 512 products: 1e-5 absolute, or 1e-6 of Q-values that reach about 18
@@ -148,20 +152,65 @@ def test_sidecars_describe_the_env(export_dir, eval_env):
     np.testing.assert_allclose(joints["armature"], env.mj_model.dof_armature[6:])
     assert min(joints["frictionloss"]) > 0 and min(joints["armature"]) > 0
     m = env.mj_model  # both 'legs': the feet, knees, thighs, hips and 4 trunk spheres
-    touching = [m.geom(g).name for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g]]
+    touching = [m.geom(g).name for g in range(m.ngeom)
+                if m.geom_conaffinity[g] and m.geom_bodyid[g]]
     assert expert["contact_geoms"] == touching and len(touching) == 20, expert["contact_geoms"]
     assert expert["joints"] == [env.mj_model.joint(j).name for j in range(1, 13)]
     gains = (expert["kp"], expert["kd"], expert["policy_dt"], expert["sim_dt"])
     assert gains == (20.0, 0.5, 0.02, 0.004)
-    sha = ddqn_speed.file_sha256(EXPERTS / "3.5" / "policy.msgpack")
+    sha = file_sha256(EXPERTS / "3.5" / "policy.msgpack")
     assert expert["source"]["sha256"] == sha
     selector = json.loads((export_dir / "selector.json").read_text())
     assert selector["commands"] == selector["experts"] == list(TIERS)
-    assert selector["decision_steps"] == ddqn_speed.DECISION_STEPS
+    assert selector["decision_steps"] == routes.DECISION_STEPS
     ahead, scan = selector["look_ahead"], expert["height_scan"]
     assert ahead["points"] == []  # the shipped selector reads the experts' observation alone
     assert (ahead["offset"], ahead["clip"]) == (scan["offset"], scan["clip"])
     assert ahead["scale"] == next(p["scale"] for p in layout if p["name"] == "height_scan")
+
+
+def export_cli(tmp_path, *files):
+    """deploy/export_onnx.py FILES --out-dir <tmp_path>/out as a process: (result, out dir)."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(REPO / "deploy" / "export_onnx.py"), *map(str, files),
+           "--out-dir", str(out)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    return run, out
+
+
+def test_export_cli_tells_the_files_apart(tmp_path, export_dir):
+    """One command for experts and selectors, each recognised by its format: the same graphs
+    and sidecars as the module's export."""
+    run, out = export_cli(tmp_path, SELECTOR, EXPERTS / "2.5" / "policy.msgpack")
+    assert run.returncode == 0, run.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["expert_2.5.json", "expert_2.5.onnx",
+                                                     "selector.json", "selector.onnx"]
+    for name in ("expert_2.5", "selector"):
+        assert (out / f"{name}.onnx").read_bytes() == (export_dir / f"{name}.onnx").read_bytes()
+        got, want = (json.loads((d / f"{name}.json").read_text()) for d in (out, export_dir))
+        assert got["format"].endswith(("onnx-expert/1", "onnx-selector/1"))
+        assert {k: v for k, v in got.items() if k != "source"} == \
+            {k: v for k, v in want.items() if k != "source"}
+        assert got["source"]["sha256"] == want["source"]["sha256"]
+
+
+@pytest.mark.parametrize("bad", ["missing", "checkpoint", "corrupt"])
+def test_export_cli_refuses_bad_input_in_one_line(tmp_path, bad):
+    """A missing file, a training checkpoint or a corrupt file among good ones: exit 2, one
+    `error:` line naming it, nothing written."""
+    path = tmp_path / f"{bad}.msgpack"
+    if bad == "checkpoint":
+        write_blob(path, {"format": "dual-layer-go1/ppo-expert-checkpoint/1"})
+    elif bad == "corrupt":
+        path.write_bytes(b"not a file of this project")
+    run, out = export_cli(tmp_path, EXPERTS / "0.5" / "policy.msgpack", path)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == 1, run.stderr
+    assert lines[0].startswith("error: ") and str(path) in lines[0], lines
+    if bad == "checkpoint":
+        assert "training checkpoint" in lines[0]
+    assert not out.exists()
 
 
 def test_runner_pd_torque_is_go1_envs(export_dir, eval_env):
@@ -263,16 +312,16 @@ class Recording:
 def test_runner_selector_obs_has_the_look_ahead(look_ahead_export, eval_scene, eval_env,
                                                 recorded):
     """With a look-ahead scan in selector.json, the runner's selector observation equals
-    ddqn_speed.selector_obs on uneven ground (so the points' order and signs count), its ONNX
+    policy.selector_obs on uneven ground (so the points' order and signs count), its ONNX
     Q-values the JAX ones, and the controller asks the selector every 10 steps with it."""
     folder, path = look_ahead_export
     spec, experts, graph = run_onnx.load_export(folder)
-    sel = ddqn_speed.load_selector(path)
+    sel = policy.load_selector(path)
     k = len(sel.look_ahead)
     assert k == 18 and spec.decision_steps == sel.decision_steps == 10
     np.testing.assert_allclose(spec.look_ahead_points, sel.look_ahead)
     ground = run_onnx.ground_of(eval_scene[1])
-    jax_obs = jax.jit(jax.vmap(lambda obs, qpos: ddqn_speed.selector_obs(
+    jax_obs = jax.jit(jax.vmap(lambda obs, qpos: policy.selector_obs(
         eval_env.env, sel.look_ahead, eval_env.params, obs, qpos)))
     want = np.asarray(jax_obs(recorded["obs"].reshape(-1, go1_env.OBS_SIZE),
                               recorded["qpos"].reshape(-1, 19))).reshape(STEPS, N, -1)
@@ -284,7 +333,7 @@ def test_runner_selector_obs_has_the_look_ahead(look_ahead_export, eval_scene, e
     ahead = want[..., go1_env.OBS_SIZE:]
     assert ahead.std(-1).mean() > 0.05  # uneven ground under the points, not one height
     flat = got.reshape(-1, got.shape[-1])
-    q_jax = np.asarray(ddqn_speed.q_values(sel.q_hidden, sel.params, sel.normalizer, flat))
+    q_jax = np.asarray(policy.q_values(sel.q_hidden, sel.params, sel.normalizer, flat))
     np.testing.assert_allclose(graph.run(None, {"obs": flat})[0], q_jax, rtol=1e-6, atol=1e-5)
     i = next(i for i in range(N) if not recorded["done"][:25, i].any())
     recording = Recording(graph)

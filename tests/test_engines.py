@@ -1,6 +1,7 @@
-"""evaluate.py's two physics engines: MJX and plain MuJoCo (`evaluate.MujocoEngine`, `--engine
-mujoco`) build the same observation from the same state and walk alike on a plane; a reset
-plain-MuJoCo engine walks as a new one; the flag and the engine refuse what they cannot run."""
+"""evaluate.py's two physics engines: MJX and plain MuJoCo (`dual_layer.routes.MujocoEngine`,
+`--engine mujoco`) build the same observation from the same state and walk alike on a plane; a
+reset plain-MuJoCo engine walks as a new one; the flag and the engine refuse what they cannot
+run."""
 
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import evaluate
 import go1_env
 import terrain as T
 from conftest import REPO
+from dual_layer import routes
 
 N = 8  # robots: test_env.py's batch, so that a whole-suite run compiles the MJX step once
 STEPS = 50  # 1 s
@@ -39,8 +41,8 @@ def plane(eval_env, flat_params, flat_terrain):
     tiles = jnp.array([[0, j] for j in range(7)] + [[3, 3]], jnp.int32)
     start = eval_env.reset_to(flat_params, jax.random.split(jax.random.key(0), N), tiles,
                               HEADINGS, jnp.zeros(N))
-    return {"start": start, "params": evaluate.stack_params([flat_params]),
-            "engine": evaluate.MujocoEngine(eval_env.env, [flat_terrain], N, workers=2)}
+    return {"start": start, "params": routes.stack_params([flat_params]),
+            "engine": routes.MujocoEngine(eval_env.env, [flat_terrain], N, workers=2)}
 
 
 def sine_action(k: int) -> jax.Array:
@@ -105,7 +107,7 @@ def test_both_engines_walk_alike_on_a_plane(eval_env, flat_params, plane):
 def test_a_reset_engine_walks_as_a_new_one(plane):
     """engine.reset() leaves no trace of the last episode (the solver's warm start included): the
     same start and actions after a reset give the same states bit for bit, as the noise seeds of
-    one evaluate.run_rollout need."""
+    one routes.run_rollout need."""
     engine, params = plane["engine"], plane["params"]
     fresh = mujoco.MjData(engine.models[0])
     walks = []
@@ -126,7 +128,7 @@ def test_the_mujoco_engine_refuses_a_randomised_robot():
     cfg = go1_env.EnvConfig(tier=2.5, terrain=T.TerrainConfig(layout="flat"), randomize="uniform")
     terrain = T.make_terrain(cfg.terrain)
     with pytest.raises(go1_env.EnvError, match="randomize 'off'.*not randomize 'uniform'"):
-        evaluate.MujocoEngine(go1_env.Go1Env(cfg, terrain), [terrain], 1)
+        routes.MujocoEngine(go1_env.Go1Env(cfg, terrain), [terrain], 1)
 
 
 def test_engine_flag(capsys):

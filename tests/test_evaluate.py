@@ -1,6 +1,8 @@
-"""evaluate.py: the distance measure, the shared routes, Figure 5's route, the flags, a tiny
-end-to-end run in each engine, the expert report, and scripts/rule_commands.py."""
+"""evaluate.py and dual_layer/routes.py: the distance measure, the shared routes, Figure 5's
+route, the flags, a tiny end-to-end run in each engine, the expert report, scripts/ablation.py
+and scripts/rule_commands.py; and that no script imports another."""
 
+import ast
 import csv
 import dataclasses
 import json
@@ -16,11 +18,14 @@ import mujoco
 import numpy as np
 import pytest
 
-import ddqn_speed
 import evaluate
 import go1_env
-import ppo_expert
 import terrain as T
+from dual_layer import policy, routes
+from dual_layer import run as run_lib
+from dual_layer.policy import (MLP, load_experts, normalizer_init, save_policy, save_selector,
+                               selector_description)
+from dual_layer.run import CheckpointError
 from terrain import TIERS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +37,7 @@ def test_distance_straight_walk():
     t = np.arange(1, 501)
     x = (4.0 + 0.02 * t)[:, None]  # 1 m/s along +x
     alive = np.ones((500, 1), bool)
-    np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [10.0],
+    np.testing.assert_allclose(routes.route_distance(np.array([4.0]), x, alive), [10.0],
                                atol=1e-9)
 
 
@@ -40,7 +45,7 @@ def test_distance_is_along_the_initial_heading_when_turning():
     # a robot that turns 90 degrees left after 2 m and walks 3 m along +y has walked 2 m forward
     x = np.concatenate([4.0 + np.linspace(0.02, 2.0, 100), np.full(400, 6.0)])[:, None]
     alive = np.ones((500, 1), bool)
-    np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [2.0], atol=1e-9)
+    np.testing.assert_allclose(routes.route_distance(np.array([4.0]), x, alive), [2.0], atol=1e-9)
 
 
 def test_distance_stops_where_the_robot_fell():
@@ -48,7 +53,7 @@ def test_distance_stops_where_the_robot_fell():
     x = (4.0 + 0.05 * t)[:, None]  # 2.5 m/s, but it falls at step 200 and slides on
     alive = np.ones((500, 1), bool)
     alive[199:] = False  # alive[t] is False from the step of the fall on
-    np.testing.assert_allclose(evaluate.route_distance(np.array([4.0]), x, alive), [0.05 * 200],
+    np.testing.assert_allclose(routes.route_distance(np.array([4.0]), x, alive), [0.05 * 200],
                                atol=1e-9)
 
 
@@ -62,7 +67,7 @@ def test_falls_are_placed_on_the_tile_they_happened_on():
                    [[3.5 * size, 4.5 * size], [2.0, 1.0], [7.6 * size, 0.5 * size]]])[:, None]
     alive = np.array([[True, True, True], [False, True, False], [False, True, False]])[:, None]
     fell = np.array([[True, False, True]])
-    falls = evaluate.fall_tiles([t], xy, alive, fell, dt=0.02)
+    falls = routes.fall_tiles([t], xy, alive, fell, dt=0.02)
     kind, row = falls["kind"], falls["row"]
     assert kind.tolist() == [[int(t.tile_types[2, 4]), -1, -1]]
     assert row.tolist() == [[int(t.tile_tiers[2, 4]), -1, -1]]
@@ -74,11 +79,11 @@ def test_falls_are_placed_on_the_tile_they_happened_on():
     assert falls["time_s"][0, 2] == pytest.approx(0.04)  # a fall on the border has a time, no tile
     # the first robot stood on tile (2, 4) up to its fall (not on (3, 4), where it slid after), the
     # second on tile (0, 0), the third on no tile
-    entered = evaluate.tiles_entered([t], xy, alive)
+    entered = routes.tiles_entered([t], xy, alive)
     assert entered.shape == (1, 3, len(T.TERRAIN_TYPES), len(TIERS)) and entered.sum() == 2
     assert entered[0, 0, t.tile_types[2, 4], t.tile_tiers[2, 4]] == 1
     assert entered[0, 1, t.tile_types[0, 0], t.tile_tiers[0, 0]] == 1 and entered[0, 2].sum() == 0
-    name = lambda i, j: evaluate.tile_class(t.tile_types[i, j], t.tile_tiers[i, j])  # noqa: E731
+    name = lambda i, j: routes.tile_class(t.tile_types[i, j], t.tile_tiers[i, j])  # noqa: E731
     assert name(2, 4) == (f"{T.TERRAIN_TYPES[t.tile_types[2, 4]]}, "
                           f"{TIERS[t.tile_tiers[2, 4]]} m/s row")
     # the two tiles may be of one class: count into the expected dict
@@ -86,15 +91,15 @@ def test_falls_are_placed_on_the_tile_they_happened_on():
     expected[name(0, 0)]["entered"] += 1
     expected[name(2, 4)]["entered"] += 1
     expected[name(2, 4)]["falls"] += 1
-    assert evaluate.falls_by_tile(kind, row, entered) == expected
-    assert evaluate.fall_list(falls, seeds=(1000,), routes=np.array([4, 0, 0])) == [
+    assert routes.falls_by_tile(kind, row, entered) == expected
+    assert routes.fall_list(falls, seeds=(1000,), routes=np.array([4, 0, 0])) == [
         {"map_seed": 1000, "route": 4, "tile": name(2, 4),
          "difficulty": round(float(t.tile_difficulty[2, 4]), 3),
          "x_in_tile_m": round(0.6 * size, 2), "time_s": 0.04}]
 
 
 def test_plan_gives_every_method_the_same_routes():
-    plan = evaluate.make_plan((1, 4, 5, 6), 3)
+    plan = routes.make_plan((1, 4, 5, 6), 3)
     for m in (1, 4, 5, 6):
         assert plan.route[plan.method == m].tolist() == [0, 1, 2]
     assert plan.fixed[plan.method == 4].tolist() == [3, 3, 3]
@@ -105,13 +110,13 @@ def test_plan_gives_every_method_the_same_routes():
     assert plan.selector[plan.method == 5].tolist() == [0, 0, 0]
     assert plan.selector[plan.method == 6].tolist() == [1, 1, 1]
     assert (plan.selector[plan.method <= 4] == -1).all()
-    assert plan.tick == ddqn_speed.DECISION_STEPS and (plan.every == 1).all()
+    assert plan.tick == routes.DECISION_STEPS and (plan.every == 1).all()
 
 
 def test_plan_ticks_at_the_fastest_selector():
     """A 5 Hz variant (10 steps) beside the 2.5 Hz selectors: ticks of 10 steps, the 20-step
     robots deciding at every second tick."""
-    plan = evaluate.make_plan((4, 6, 7, 8), 2, variants=("fast", "look"),
+    plan = routes.make_plan((4, 6, 7, 8), 2, variants=("fast", "look"),
                               decision_steps={"four": 20, "fast": 10, "look": 20})
     assert plan.selectors == ("four", "fast", "look")
     assert plan.tick == 10
@@ -125,19 +130,19 @@ def test_command_use_counts_only_the_steps_walked():
     # two robots, four steps: the first walks all four, the second falls on its second step
     command = np.array([[0.5, 3.5], [0.5, 2.5], [3.5, 0.5], [3.5, 0.5]])
     alive = np.array([[True, True], [True, False], [True, False], [True, False]])
-    mean, share = evaluate.command_use(command, alive)
+    mean, share = routes.command_use(command, alive)
     np.testing.assert_allclose(mean, [2.0, 3.0])  # (0.5+0.5+3.5+3.5)/4; (3.5+2.5)/2
     np.testing.assert_allclose(share, [[0.5, 0.0, 0.0, 0.5], [0.0, 0.0, 0.5, 0.5]])
 
 
 def test_every_method_meets_the_same_observation_noise():
     """Robot (map, route) draws the same noise under every method; maps and routes their own."""
-    plan = evaluate.make_plan((1, 6), 2)
+    plan = routes.make_plan((1, 6), 2)
     first_obs = {}
     for level in (1.0, 0.0):
-        env, one_map = go1_env.make_env(evaluate.eval_env_config(level), seed=1000)
-        start, _ = evaluate.make_rollout(env, plan, (16,), {}, 1)
-        params = evaluate.stack_params([one_map, one_map])
+        env, one_map = go1_env.make_env(routes.eval_env_config(level), seed=1000)
+        start, _ = routes.make_rollout(env, plan, 1)
+        params = routes.stack_params([one_map, one_map])
         first_obs[level] = np.asarray(start(params, 3).state.obs)  # [2, R, 235]
         if level == 1.0:  # the noise seed is an argument of the compiled start, not a constant
             np.testing.assert_array_equal(np.asarray(start(params, 3).state.obs),
@@ -152,8 +157,8 @@ def test_every_method_meets_the_same_observation_noise():
 
 
 def test_decisions_come_from_the_selector_period():
-    cfg = evaluate.eval_env_config()
-    assert evaluate.decisions_per_episode(cfg) * ddqn_speed.DECISION_STEPS == cfg.max_steps == 500
+    cfg = routes.eval_env_config()
+    assert routes.decisions_per_episode(cfg) * routes.DECISION_STEPS == cfg.max_steps == 500
 
 
 # -- Figure 5's route and Figure 4's curves -----------------------------------------------------
@@ -162,7 +167,7 @@ def route_traces(paths: dict, commands: dict, falls: dict, steps: int = 100):
     """x, command, alive [T, maps=1, R] and fell [1, R] of make_plan((4, 6), 3), robot by robot:
     paths[(m, r)] the final distance, commands[(m, r)] (from step, speed), falls[(m, r)] the
     step of a fall."""
-    plan = evaluate.make_plan((4, 6), 3)
+    plan = routes.make_plan((4, 6), 3)
     x = np.zeros((steps, 1, plan.route.size))
     command = np.full((steps, 1, plan.route.size), 3.5)
     alive = np.ones((steps, 1, plan.route.size), bool)
@@ -195,7 +200,7 @@ def test_figure5_route_is_where_the_selector_slowed_before_the_fall():
     # with no route where only method 4 fell, the largest difference
     plan, x, command, alive, fell = route_traces(paths, {}, {})
     assert evaluate.contrast_route(plan, x, command, alive, fell) == (0, 2)
-    assert evaluate.contrast_route(evaluate.make_plan((4, 5), 3), x, command, alive, fell) is None
+    assert evaluate.contrast_route(routes.make_plan((4, 5), 3), x, command, alive, fell) is None
 
 
 def test_running_mean_of_a_curve(tmp_path):
@@ -205,11 +210,11 @@ def test_running_mean_of_a_curve(tmp_path):
         w.writeheader()
         for i, v in enumerate(["1", "", "3", "5", "nan", "7"]):
             w.writerow({"iteration": i, "charts/episodic_return": v})
-    x, y = evaluate.read_curve(log)
+    x, y = run_lib.read_column(log)  # Figure 4's curves
     assert x.tolist() == [0, 2, 3, 5] and y.tolist() == [1, 3, 5, 7]
-    mx, my = evaluate.running_mean(x, y, 2)
+    mx, my = run_lib.running_mean(x, y, 2)
     assert mx.tolist() == [2, 3, 5] and my.tolist() == [2, 4, 6]
-    assert evaluate.running_mean(x, y, 1)[1].tolist() == y.tolist()
+    assert run_lib.running_mean(x, y, 1)[1].tolist() == y.tolist()
 
 
 # -- flags -----------------------------------------------------------------------------------
@@ -221,6 +226,7 @@ def test_running_mean_of_a_curve(tmp_path):
     (["--difficulty", "1", "0.5"], "--difficulty"),
     (["--chunks", "4"], "--chunks 4 must divide the 25 decisions"),
     (["--episodes", "8"], "--episodes"),
+    (["--ablation"], "ablation"),  # scripts/ablation.py's now
 ])
 def test_bad_flags_are_refused_in_one_line(argv, names, capsys):
     with pytest.raises(SystemExit) as e:
@@ -234,8 +240,8 @@ def test_installed_variants_are_the_variant_folders_with_a_selector(tmp_path):
         (tmp_path / name).mkdir()
         (tmp_path / name / "selector.msgpack").write_bytes(b"x")
     (tmp_path / "fall").mkdir()  # a folder without its selector
-    assert evaluate.installed_variants(tmp_path) == ("look", "all")  # SELECTOR_VARIANTS order
-    assert evaluate.installed_variants(tmp_path / "none") == ()
+    assert routes.installed_variants(tmp_path) == ("look", "all")  # SELECTOR_VARIANTS order
+    assert routes.installed_variants(tmp_path / "none") == ()
 
 
 def test_good_flags_parse():
@@ -245,66 +251,66 @@ def test_good_flags_parse():
 
 # -- a tiny end-to-end run on random checkpoints ----------------------------------------------
 
+def write_selector(root, name, speeds, q_hidden, seed, command, look_ahead=np.zeros((0, 2)),
+                   decision_steps=20):
+    """An untrained selector over the experts of root/experts, as ddqn_speed.py writes one."""
+    _, files = load_experts(root / "experts", speeds)
+    obs_size = go1_env.OBS_SIZE + len(look_ahead)
+    q = MLP(q_hidden, len(TIERS)).init(jax.random.PRNGKey(seed), jnp.zeros(obs_size))["params"]
+    env = dataclasses.asdict(go1_env.EnvConfig(tier=3.5, terrain=T.TerrainConfig(layout="eval")))
+    save_selector(root / "selectors" / name / "selector.msgpack",
+                  selector_description(obs_size, look_ahead, decision_steps, q_hidden), speeds, q,
+                  normalizer_init(obs_size), files, json.dumps({"env": env}),
+                  {"runs": [{"command": command}]})
+
+
 @pytest.fixture(scope="module")
 def random_checkpoints(tmp_path_factory):
     """Untrained experts (small networks, all with the same parameters) and untrained selectors
-    over them, written with the trainers' own save functions."""
+    over them, in the files the trainers write (dual_layer.policy's save_policy and
+    save_selector)."""
     root = tmp_path_factory.mktemp("ckpt")
+    hidden = (16, 16)
+    params = MLP(hidden, go1_env.NUM_ACTIONS, out_scale=0.01).init(
+        jax.random.PRNGKey(0), jnp.zeros(go1_env.OBS_SIZE))["params"]
     for s in TIERS:
-        args = ppo_expert.Args(speed=s, actor_hidden=(16, 16), critic_hidden=(16,))
-        actor, _ = ppo_expert.make_networks(args.actor_hidden, args.critic_hidden)
-        params = actor.init(jax.random.PRNGKey(0), jnp.zeros(go1_env.OBS_SIZE))["params"]
-        ppo_expert.save_policy(root / "experts" / f"{s}" / "policy.msgpack", s, args.actor_hidden,
-                               params, ppo_expert.normalizer_init(),
-                               json.dumps(dataclasses.asdict(args)),
-                               {"runs": [{"command": f"python ppo_expert.py --speed {s}"}]})
-    for kind, speeds in (("four", TIERS), ("single", (2.5,))):
-        args = ddqn_speed.Args(experts=kind, expert_dir=str(root / "experts"), q_hidden=(16,))
-        _, _, files = ddqn_speed.load_experts(args.expert_dir, speeds)
-        q = ddqn_speed.QNetwork(args.q_hidden).init(jax.random.PRNGKey(1),
-                                                    jnp.zeros(go1_env.OBS_SIZE))["params"]
-        ddqn_speed.save_selector(root / "selectors" / kind / "selector.msgpack", args, q,
-                                 ddqn_speed.normalizer_init(), files,
-                                 {"runs": [{"command": ddqn_speed.command_line(args)}]})
+        env = dataclasses.asdict(go1_env.EnvConfig(tier=s))  # the expert's training env
+        save_policy(root / "experts" / f"{s}" / "policy.msgpack", s, hidden, params,
+                    normalizer_init(), json.dumps({"speed": s, "env": env}),
+                    {"runs": [{"command": f"python ppo_expert.py --speed {s}"}]})
+    write_selector(root, "four", TIERS, (16,), 1, "python ddqn_speed.py")
+    write_selector(root, "single", (2.5,), (16,), 1, "python ddqn_speed.py --experts single")
     # a variant over the four experts: its own 0.3 m look-ahead scan (9 points), 5 Hz
-    args = ddqn_speed.Args(expert_dir=str(root / "experts"), q_hidden=(16,), look_ahead_m=0.3,
-                           decision_steps=10)
-    _, _, files = ddqn_speed.load_experts(args.expert_dir, TIERS)
-    q = ddqn_speed.QNetwork(args.q_hidden).init(jax.random.PRNGKey(2),
-                                                jnp.zeros(args.obs_size))["params"]
-    ddqn_speed.save_selector(root / "selectors" / "fastlook" / "selector.msgpack", args, q,
-                             ddqn_speed.normalizer_init(args.obs_size), files,
-                             {"runs": [{"command": "python ddqn_speed.py --look-ahead-m 0.3 "
-                                                   "--decision-steps 10"}]})
+    write_selector(root, "fastlook", TIERS, (16,), 2,
+                   "python ddqn_speed.py --look-ahead-m 0.3 --decision-steps 10",
+                   policy.look_ahead_points(0.3, 0.1, (-0.15, 0.0, 0.15)), 10)
     return root
 
 
 def rollout_pieces(root, methods, variants=()):
-    """The env of map 1000, its params on a map axis, a Plan of one route per method, and the
+    """The env of map 1000, its params on a map axis, a Plan of three routes per method, and the
     loaded policies of random_checkpoints."""
-    args = evaluate.Args(expert_dir=str(root / "experts"), variants=tuple(variants),
-                         selector_dir=str(root / "selectors"),
-                         selector_four=str(root / "selectors/four/selector.msgpack"),
-                         selector_single=str(root / "selectors/single/selector.msgpack"))
-    pol = evaluate.load_policies(args, methods)
-    env, one_map = go1_env.make_env(evaluate.eval_env_config(), seed=1000)
-    plan = evaluate.make_plan(methods, 3, variants,
-                              {n: spec.decision_steps for n, spec in pol.specs.items()})
-    return env, evaluate.stack_params([one_map]), plan, pol
+    pol = routes.load_policies(methods, str(root / "experts"),
+                               str(root / "selectors/four/selector.msgpack"),
+                               str(root / "selectors/single/selector.msgpack"),
+                               str(root / "selectors"), variants)
+    env, one_map = go1_env.make_env(routes.eval_env_config(), seed=1000)
+    plan = routes.make_plan(methods, 3, variants,
+                            {n: s.decision_steps for n, s in pol.sels.items()})
+    return env, routes.stack_params([one_map]), plan, pol
 
 
 def test_each_selector_decides_on_its_own_observation_and_period(random_checkpoints):
-    """At the first tick every selector decides on its own observation (ddqn_speed.selector_obs:
+    """At the first tick every selector decides on its own observation (policy.selector_obs:
     method 7's with its 9 look-ahead points); then a rule that names a new tier every 10 steps is
     followed by the 5 Hz variant's robots at every tick and by method 6's at every second one."""
     env, params, plan, pol = rollout_pieces(random_checkpoints, (6, 7), ("fastlook",))
-    assert plan.tick == 10 and pol.specs["fastlook"].look_ahead.shape == (9, 2)
+    assert plan.tick == 10 and pol.sels["fastlook"].points.shape == (9, 2)
 
     def rule(params, state):  # [maps, R]: none at first, then tier (steps // 10) mod 4
         return jnp.where(state.step_count < 10, -1, (state.step_count // 10) % len(TIERS))
 
-    start, chunk = evaluate.make_rollout(env, plan, pol.actor_hidden, pol.specs, 6,
-                                         command_rule=rule)
+    start, chunk = routes.make_rollout(env, plan, 6, command_rule=rule)
     walk = start(params, 0)
     after, trace = chunk(params, pol.experts, pol.sels, walk)
     chunk(params, pol.experts, pol.sels, after)
@@ -312,12 +318,12 @@ def test_each_selector_decides_on_its_own_observation_and_period(random_checkpoi
     command = np.asarray(trace["command"])[:, 0]  # [60 steps, R]
     one_map = jax.tree.map(lambda x: x[0], params)
     for m, name in ((6, "four"), (7, "fastlook")):
-        spec, sel = pol.specs[name], pol.sels[name]
-        obs = jax.vmap(lambda o, q: ddqn_speed.selector_obs(env, spec.look_ahead, one_map, o, q))(
+        sel = pol.sels[name]
+        obs = jax.vmap(lambda o, q: policy.selector_obs(env, sel.points, one_map, o, q))(
             walk.state.obs[0], walk.state.data.qpos[0])
-        assert obs.shape == (6, go1_env.OBS_SIZE + len(spec.look_ahead))
-        want = np.asarray(TIERS)[np.argmax(np.asarray(ddqn_speed.q_values(
-            spec.q_hidden, sel["params"], sel["normalizer"], obs)), axis=-1)][plan.method == m]
+        assert obs.shape == (6, go1_env.OBS_SIZE + len(sel.points))
+        want = np.asarray(TIERS)[np.argmax(np.asarray(policy.q_values(
+            sel.q_hidden, sel.params, sel.normalizer, obs)), axis=-1)][plan.method == m]
         np.testing.assert_array_equal(command[:10, plan.method == m], want[None].repeat(10, 0))
     t = np.arange(10, 60)
     np.testing.assert_array_equal(command[10:, plan.method == 7],
@@ -376,7 +382,7 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
                                                            "fastlook": True}
     assert meta["variants"] == ["fastlook"] and meta["methods"] == [1, 4, 5, 6, 7]
     assert meta["command"].startswith("python evaluate.py --seeds 1000 1001")
-    assert meta["checkpoints"]["expert 0.5"] == ddqn_speed.file_sha256(
+    assert meta["checkpoints"]["expert 0.5"] == run_lib.file_sha256(
         root / "experts" / "0.5" / "policy.msgpack")
     assert "trained over other expert files" not in run.stdout + table
     for m in ("1", "4", "5", "6", "7"):
@@ -391,7 +397,8 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
     assert data["methods"]["1"]["mean_command_mps"] == pytest.approx(0.5, abs=1e-6)
     assert data["methods"]["4"]["command_share"]["3.5"] == pytest.approx(1.0)
     assert "| Method |" in (out / "breakdown.md").read_text()
-    assert sorted(p.name for p in out.glob("*.png")) == ["figure4.png", "figure5.png", "table4.png"]
+    assert sorted(p.name for p in out.glob("*.png")) == ["figure4.png", "figure5.png",
+                                                         "table4.png"]
     for png in out.glob("*.png"):
         assert png.stat().st_size > 5000, png
 
@@ -400,13 +407,13 @@ def test_paired_lead_is_over_map_seed_pairs():
     base = np.zeros((2, 3, 4))  # [seeds, maps, routes]
     dist = base + np.arange(6, dtype=float).reshape(2, 3, 1)  # pair means 0..5
     dist[0, 0] = [4.0, -4.0, 0.0, 0.0]  # routes of a pair average out first
-    mean, se, pairs = evaluate.paired_lead(dist, base)
+    mean, se, pairs = routes.paired_lead(dist, base)
     assert pairs == 6 and mean == pytest.approx(2.5)
     assert se == pytest.approx(np.std(np.arange(6), ddof=1) / np.sqrt(6))
 
 
 def test_command_by_type_counts_the_walking_steps_on_each_tile_type():
-    t = T.make_terrain(evaluate.eval_env_config().terrain)
+    t = T.make_terrain(routes.eval_env_config().terrain)
     size = t.tile_size
     centre = lambda i, j: [(i + 0.5) * size, (j + 0.5) * size]  # noqa: E731
     # one map, methods 6 (robot 0) and 7 (robot 1), three steps: robot 1 falls after its first
@@ -414,8 +421,8 @@ def test_command_by_type_counts_the_walking_steps_on_each_tile_type():
                    [[-5.0, -5.0], centre(1, 0)]])[:, None]  # [T, 1, R, 2]
     command = np.array([[3.5, 0.5], [1.5, 2.5], [1.5, 2.5]])[:, None]
     alive = np.array([[True, False], [True, False], [True, False]])[:, None]
-    plan = evaluate.make_plan((6, 7), 1, ("v",))
-    counts = evaluate.command_by_type(plan, (6, 7), [t], xy, command, alive)
+    plan = routes.make_plan((6, 7), 1, ("v",))
+    counts = routes.command_by_type(plan, (6, 7), [t], xy, command, alive)
     want6 = np.zeros((len(T.TERRAIN_TYPES), len(TIERS)), int)
     want6[t.tile_types[0, 0], 3] += 1
     want6[t.tile_types[0, 1], 1] += 1
@@ -429,16 +436,16 @@ def test_command_by_type_counts_the_walking_steps_on_each_tile_type():
 def test_ablation_writes_its_tables_and_plot(random_checkpoints, tmp_path, cache_env):
     root = random_checkpoints
     out = tmp_path / "results"
-    cmd = [sys.executable, str(ROOT / "evaluate.py"), "--ablation", "--seeds", "1000",
-           "--episodes", "1", "--ablation-seeds", "0", "1", "--chunks", "1", "--out", str(out),
+    cmd = [sys.executable, str(ROOT / "scripts" / "ablation.py"), "--seeds", "1000",
+           "--episodes", "1", "--noise-seeds", "0", "1", "--chunks", "1", "--out", str(out),
            "--expert-dir", str(root / "experts"),
            "--selector-four", str(root / "selectors/four/selector.msgpack"),
            "--selector-dir", str(root / "selectors"), "--variants", "fastlook"]
     run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900,
                          env=cache_env())
     assert run.returncode == 0, run.stderr[-3000:]
-    data = json.loads((out / "ablation" / "ablation.json").read_text())
-    assert data["meta"]["noise_seeds"] == [0, 1]
+    data = json.loads((out / "ablation.json").read_text())
+    assert data["meta"]["noise_seeds"] == [0, 1] and data["meta"]["variants"] == ["fastlook"]
     assert set(data["settings"]) == {"default", "full"}
     assert data["settings"]["full"]["difficulty"] == [1.0, 1.0]
     for setting in data["settings"].values():
@@ -453,12 +460,30 @@ def test_ablation_writes_its_tables_and_plot(random_checkpoints, tmp_path, cache
             assert sum(map(sum, r["command_by_type"].values())) > 0
         for r in rows.values():
             assert len(r["falls"]) == 2 and all(0 <= f <= 1 for f in r["falls"])
-    text = (out / "ablation" / "ablation.md").read_text()
+    text = (out / "ablation.md").read_text()
     assert "**Default difficulty**" in text and "**Full difficulty**" in text
     assert "| 7 | 'fastlook' selector |" in text and "| 4 | fixed 3.5 m/s |" in text
     assert "'fastlook' selector:" in text  # its command-per-terrain table
-    assert (out / "ablation" / "commands.png").stat().st_size > 5000
-    assert not (out / "table4.md").exists()
+    assert (out / "commands.png").stat().st_size > 5000
+    assert data["meta"]["command"].startswith("python scripts/ablation.py --noise-seeds 0 1 ")
+    assert sorted(p.name for p in out.iterdir()) == ["ablation.json", "ablation.md",
+                                                     "commands.png"]
+
+
+@pytest.mark.parametrize("argv,names", [
+    (["--noise-seeds"], "--noise-seeds"),
+    (["--chunks", "4"], "--chunks 4 must divide the 25 decisions"),
+    (["--variants", "four"], "--variants 'four'"),
+    (["--variants", "look", "look"], "each name once"),
+    (["--ablation"], "ablation"),
+])
+def test_ablation_refuses_bad_flags_in_one_line(argv, names, capsys):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import ablation
+    with pytest.raises(SystemExit) as e:
+        ablation.parse_args(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and names in err[0]
 
 
 def test_end_to_end_in_plain_mujoco(random_checkpoints, tmp_path):
@@ -505,29 +530,29 @@ def test_missing_checkpoint_names_the_file_and_command(tmp_path):
 
 def test_a_selector_over_other_experts_is_refused_or_noticed(random_checkpoints):
     four = random_checkpoints / "selectors" / "four" / "selector.msgpack"
-    sel = evaluate.checked_selector(four, TIERS, "unused")
+    sel = policy.checked_selector(four, TIERS, "unused")
     assert sel.q_hidden == (16,)
-    with pytest.raises(ddqn_speed.CheckpointError,
+    with pytest.raises(CheckpointError,
                        match=r"over the experts \[0.5, 1.5, 2.5, 3.5\], expected \[2.5\]"):
-        evaluate.checked_selector(four, (2.5,), "unused")
-    with pytest.raises(ddqn_speed.CheckpointError, match="missing selector .*: make it with `cmd`"):
-        evaluate.checked_selector(four.with_name("other.msgpack"), TIERS, "cmd")
-    _, _, files = ddqn_speed.load_experts(random_checkpoints / "experts", TIERS)
-    assert ddqn_speed.same_experts(sel.trained_over, files)
+        policy.checked_selector(four, (2.5,), "unused")
+    with pytest.raises(CheckpointError, match="missing selector .*: make it with `cmd`"):
+        policy.checked_selector(four.with_name("other.msgpack"), TIERS, "cmd")
+    _, files = load_experts(random_checkpoints / "experts", TIERS)
+    assert policy.same_experts(sel.trained_over, files)
     retrained = [dict(f, sha256="0" * 64) if f["speed"] == 0.5 else f for f in files]
-    assert not ddqn_speed.same_experts(sel.trained_over, retrained)
-    single = evaluate.checked_selector(four.parents[1] / "single" / "selector.msgpack", (2.5,), "")
-    assert ddqn_speed.same_experts(single.trained_over, retrained)  # it uses the 2.5 m/s expert only
+    assert not policy.same_experts(sel.trained_over, retrained)
+    single = policy.checked_selector(four.parents[1] / "single" / "selector.msgpack", (2.5,), "")
+    assert policy.same_experts(single.trained_over, retrained)  # it uses the 2.5 m/s expert only
 
 
 def write_bent_expert(src, dst):
     """Copy an untrained expert, its last layer changed to bend every joint far from its default
     angle, so that a robot it drives falls."""
-    payload = ppo_expert.read_blob(src)
+    payload = run_lib.read_blob(src)
     last = sorted(payload["params"])[-1]
     payload["params"][last]["bias"] = np.full(12, 8.0, np.float32)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
-    ppo_expert.write_blob(dst, payload)
+    run_lib.write_blob(dst, payload)
 
 
 # -- the report of one expert ---------------------------------------------------------------
@@ -565,20 +590,20 @@ def test_expert_report_in_plain_mujoco(random_checkpoints):
 def test_expert_report_uses_the_ground_the_expert_trained_on(random_checkpoints):
     """An expert trained with --env.terrain-tier is reported on that row's ground, with its own
     commands; one without, on its tier's recipe row (go1_env.TIER_GROUND: 2.5 for 3.5 m/s)."""
-    own = ppo_expert.load_policy(random_checkpoints / "experts" / "3.5" / "policy.msgpack")
+    own = policy.load_policy(random_checkpoints / "experts" / "3.5" / "policy.msgpack")
     moved_env = dict(own.env_config, terrain_tier=0.5)
-    moved = evaluate.report_env_config(moved_env, 3.5, "train", 0)
-    mine = evaluate.report_env_config(own.env_config, 3.5, "train", 0)
+    moved = routes.report_env_config(moved_env, 3.5, "train", 0)
+    mine = routes.report_env_config(own.env_config, 3.5, "train", 0)
     assert moved.terrain.tier == 0.5 and mine.terrain.tier == go1_env.TIER_GROUND[3.5] == 2.5
     assert moved.commands == mine.commands == T.TABLE2[3.5].command_range
     assert moved.noise_level == 0.0 and not moved.auto_reset and not moved.curriculum
     assert mine.randomize == "off"  # the nominal robot, whatever the expert trained with
-    assert evaluate.report_env_config(dict(own.env_config, randomize="uniform"), 3.5, "flat", 0,
+    assert routes.report_env_config(dict(own.env_config, randomize="uniform"), 3.5, "flat", 0,
                                       "edges").randomize == "edges"
-    assert evaluate.eval_env_config().randomize == "off"
-    assert evaluate.report_env_config(own.env_config, 3.5, "flat", 0).terrain.layout == "flat"
-    with pytest.raises(ddqn_speed.CheckpointError, match="does not know: warp_factor"):
-        evaluate.env_config_from_dict(dict(own.env_config, warp_factor=9))
+    assert routes.eval_env_config().randomize == "off"
+    assert routes.report_env_config(own.env_config, 3.5, "flat", 0).terrain.layout == "flat"
+    with pytest.raises(CheckpointError, match="does not know: warp_factor"):
+        routes.env_config_from_dict(dict(own.env_config, warp_factor=9))
 
 
 def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
@@ -587,7 +612,7 @@ def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
     cfg = go1_env.EnvConfig(tier=3.5, terrain=go1_env.TerrainConfig(layout="train", tier=3.5),
                             max_init_level=4, command_range=(-1.0, 3.5), command_curriculum=False)
     env, params = go1_env.make_env(cfg)
-    tile, yaw, vx = jax.vmap(evaluate.own_terrain_start, (None, None, 0))(
+    tile, yaw, vx = jax.vmap(routes.own_terrain_start, (None, None, 0))(
         env, params, jax.random.split(jax.random.PRNGKey(0), 512))
     tile, yaw, vx = np.asarray(tile), np.asarray(yaw), np.asarray(vx)
     assert len(np.unique(tile[:, 0])) == 5 and len(np.unique(tile[:, 1])) == env.tiles_shape[1]
@@ -606,7 +631,7 @@ def test_own_terrain_starts_leave_10_s_of_walking_on_the_map():
 def test_flat_starts_leave_10_s_at_3_5_m_s_on_the_map():
     cfg = go1_env.EnvConfig(tier=3.5, terrain=go1_env.TerrainConfig(layout="flat"))
     env, params = go1_env.make_env(cfg)
-    tile, yaw, _ = jax.vmap(evaluate.first_column_start, (None, None, 0))(
+    tile, yaw, _ = jax.vmap(routes.first_column_start, (None, None, 0))(
         env, params, jax.random.split(jax.random.PRNGKey(0), 64))
     tile = np.asarray(tile)
     assert (tile[:, 0] == 0).all() and len(np.unique(tile[:, 1])) == env.tiles_shape[1]
@@ -738,8 +763,8 @@ def test_rule_commands_refuses_bad_input(argv, capsys):
 
 def test_rule_columns_single_out_the_hardest_stepping_stones():
     rc = _rule_commands()
-    cfg = evaluate.eval_env_config()
-    env, params, terrains = evaluate.eval_maps(cfg, (1000, 1001))
+    cfg = routes.eval_env_config()
+    env, params, terrains = routes.stacked_maps(cfg, (1000, 1001))
     # on each map, the centre of every tile, then a point on the border
     centres = [np.concatenate([t.tile_centers.reshape(-1, 2), [[-3.0, 4.0]]]) for t in terrains]
     cols = np.asarray(rc.rule_columns(env, terrains)(params, jnp.asarray(np.stack(centres))))
@@ -787,3 +812,20 @@ def test_importing_evaluate_turns_on_deterministic_gpu_ops(given, expected):
                          env=env, timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == expected
+
+
+def test_no_script_imports_another():
+    """The scripts import dual_layer/ and the ground below it (terrain, go1_env), never each
+    other: evaluate.py, play.py and the trainers, scripts/, bench/ and deploy/."""
+    scripts = [ROOT / n for n in ("evaluate.py", "play.py", "ppo_expert.py", "ddqn_speed.py")]
+    scripts += sorted((ROOT / "scripts").glob("*.py")) + sorted((ROOT / "bench").glob("*.py"))
+    scripts += sorted((ROOT / "deploy").glob("*.py"))
+    names = {p.stem for p in scripts}
+    assert {"ablation", "rule_commands", "contact_slots", "export_onnx", "run_onnx"} <= names
+    for path in scripts:
+        tree = ast.parse(path.read_text())
+        imported = {a.name.split(".")[0] for node in ast.walk(tree)
+                    if isinstance(node, ast.Import) for a in node.names}
+        imported |= {name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+                     for name in [*(node.module or "").split("."), *(a.name for a in node.names)]}
+        assert not imported & (names - {path.stem}), (path.name, imported & names)

@@ -21,7 +21,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ("ppo_expert.py", "ddqn_speed.py", "evaluate.py", "play.py", "terrain.py",
-           "scripts/rule_commands.py", "bench/bench_env.py", "bench/contact_slots.py")
+           "scripts/rule_commands.py", "scripts/ablation.py", "bench/bench_env.py",
+           "bench/bench_train.py", "bench/contact_slots.py")
 INT_VALUES = ("0", "-1", str(10**15))
 FLOAT_VALUES = ("0", "-1", "1e30", "nan")
 

@@ -4,10 +4,12 @@ runs); scripts/make_results.sh: its commands are ones evaluate.py accepts, and a
 stops it.
 
 A whole pipeline from nothing to installed files takes minutes even at toy sizes on a CPU (four
-PPO iterations and two selector iterations to compile), so it is a manual check, in docs/gpu.md:
+PPO iterations and two selector iterations to compile), so it is a manual check, in docs/training.md:
 `RUNS=/tmp/t/runs INSTALL=/tmp/t/assets EXPERT_ARGS=... SELECTOR_ARGS=... scripts/train_all.sh`.
 """
 
+import hashlib
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -17,8 +19,18 @@ from pathlib import Path
 
 import pytest
 
-import ddqn_speed
 import evaluate
+from dual_layer.policy import SELECTOR_VARIANTS
+from dual_layer.routes import installed_variants
+
+
+def load_script(path: str):
+    """A script of scripts/ (not a package) as a module."""
+    name = "script_" + Path(path).stem
+    spec = importlib.util.spec_from_file_location(name, REPO / path)
+    module = sys.modules[name] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "train_all.sh"
@@ -40,6 +52,24 @@ def test_a_chunk_out_of_range_is_refused(tmp_path, chunk):
     assert r.stderr.splitlines() == [f"error: CHUNK_S {chunk} must be a whole number of seconds in "
                                      "[10, 540] (a call must stay under 10 minutes)"]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_half_written_compile_cache_is_refused(tmp_path):
+    """A cache unpacked from another machine's jax_cache.tar whose files differ from its manifest
+    (a truncated unpack): one line, exit 2, nothing started."""
+    cache = tmp_path / "runs" / "jax_cache"
+    cache.mkdir(parents=True)
+    (cache / "program").write_bytes(b"compiled")
+    (cache / "MANIFEST").write_text(hashlib.sha256(b"compiled!").hexdigest() + "  ./program\n")
+    r = train_all(tmp_path, "60")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == [f"error: {tmp_path / 'runs' / 'jax_cache'} is half-written "
+                                     "(its files differ from its MANIFEST): delete it, or unpack "
+                                     f"jax_cache.tar into {tmp_path / 'runs'} again"]
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["jax_cache"]
+    (cache / "MANIFEST").write_text(hashlib.sha256(b"compiled").hexdigest() + "  ./program\n")
+    r = train_all(tmp_path, "60", EXPERT_ARGS="--num-envs 0 --allow-cpu")  # a whole cache passes
+    assert r.stderr.splitlines() == ["error: --num-envs 0 must lie in [1, 1048576]"]
 
 
 def test_a_flag_a_trainer_refuses_stops_the_call_before_anything_starts(tmp_path):
@@ -69,7 +99,7 @@ def test_an_unknown_variant_is_refused_before_anything_starts(tmp_path):
     r = train_all(tmp_path, "60", VARIANTS="look slow")
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.splitlines() == ["error: VARIANTS names 'slow'; the variants are: "
-                                     + " ".join(ddqn_speed.SELECTOR_VARIANTS)]
+                                     + " ".join(SELECTOR_VARIANTS)]
     assert list(tmp_path.iterdir()) == []
 
 
@@ -102,15 +132,15 @@ def test_shipped_experts_trains_the_variants_over_the_installed_experts(tmp_path
     r = train_all(tmp_path, "60", SHIPPED_EXPERTS="1", VARIANTS="look fall")
     assert r.returncode == 1, r.stdout + r.stderr
     runs = tmp_path / "runs"
-    assert sorted(p.name for p in runs.iterdir()) == ["ddqn_fall", "ddqn_look", "experts",
-                                                      "train_all.csv"]
+    assert sorted(p.name for p in runs.iterdir() if p.name != "jax_cache") == [
+        "ddqn_fall", "ddqn_look", "experts", "train_all.csv"]
     for speed in ("0.5", "1.5", "2.5", "3.5"):
         copy = runs / "experts" / speed / "policy.msgpack"
         assert copy.read_bytes() == (experts / speed / "policy.msgpack").read_bytes()
     for name in ("look", "fall"):
         log = runs / f"ddqn_{name}" / "train.log"
         assert f"error: ddqn_{name} exited with status 2: see {log}" in r.stderr
-        flags = " ".join(ddqn_speed.SELECTOR_VARIANTS[name])
+        flags = " ".join(SELECTOR_VARIANTS[name])
         assert (f"python ddqn_speed.py {flags} --out-dir {runs / f'ddqn_{name}'} --expert-dir "
                 f"{runs / 'experts'}") in log.read_text()
     (chunk,) = (runs / "train_all.csv").read_text().splitlines()
@@ -168,7 +198,7 @@ def test_a_failing_trainer_fails_the_call(tmp_path):
         assert f"error: ppo_{speed} exited with status 2: see {log}" in r.stderr
         text = log.read_text()
         assert text.startswith("=== ") and f"python ppo_expert.py --speed {speed} --out-dir " in text
-        assert "error: JAX found no accelerator" in text
+        assert "error: no GPU or TPU found" in text
         with tarfile.open(out / f"ppo_{speed}.tar") as tar:
             assert tar.getnames() == [f"ppo_{speed}/train.log"]
     (chunk,) = (runs / "train_all.csv").read_text().splitlines()
@@ -191,13 +221,14 @@ def test_make_results_lists_commands_evaluate_accepts():
     assert [line.split(":")[0] for line in lines] == ["table4", "noise0", "full", "mujoco",
                                                       "ablation"]
     outs = set()
+    ablation = load_script("scripts/ablation.py")
     for line in lines:
         script, *flags = line.split(": python ")[1].split()
-        assert script == "evaluate.py"
-        args = evaluate.parse_args(flags)
+        module = {"evaluate.py": evaluate, "scripts/ablation.py": ablation}[script]
+        args = module.parse_args(flags)
         # every part gives each installed variant its row
-        assert args.variants == evaluate.installed_variants(REPO / "assets" / "selectors")
-        outs.add((evaluate.out_dir(args), args.ablation))
+        assert args.variants == installed_variants(REPO / "assets" / "selectors")
+        outs.add(module.out_dir(args))
     assert len(outs) == 5  # no two parts write the same files
     assert make_results("--list", "mujoco").stdout.splitlines() == [lines[3]]
 
@@ -218,24 +249,31 @@ def test_make_results_stops_at_a_failing_part(tmp_path):
     r = make_results("noise0", "full", python=str(fake))
     assert r.returncode == 1, r.stdout + r.stderr
     assert "error: part noise0 failed (exit 3)" in r.stderr
-    variants = " ".join(evaluate.installed_variants(REPO / "assets" / "selectors"))
+    variants = " ".join(installed_variants(REPO / "assets" / "selectors"))
     assert (tmp_path / "calls").read_text().splitlines() == [
         "ran evaluate.py --noise-level 0 --out results/noise0 --no-figure4"
         + (f" --variants {variants}" if variants else "")]
 
 
 def test_a_chunk_shorter_than_the_compile_is_named(tmp_path):
-    """Forty seconds are too few to compile even a tiny expert's iteration on 2 cores: every run is
+    """Ten seconds are too few to compile even a tiny expert's iteration on 2 cores: every run is
     stopped before its first iteration ends, the call asks for another (exit 3) and warns that
     the chunk is too short."""
     tiny = ("--num-envs 16 --num-steps 8 --num-minibatches 2 --actor-hidden 32 32 "
             "--critic-hidden 32 32 --total-timesteps 51200 --allow-cpu")
-    r = train_all(tmp_path, "40", EXPERT_ARGS=tiny, timeout=300)
+    r = train_all(tmp_path, "10", EXPERT_ARGS=tiny, timeout=300)
     assert r.returncode == 3, r.stdout + r.stderr
     assert r.stderr.splitlines() == [
-        "warning: no iteration ended in this chunk of 40 s for ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5: "
+        "warning: no iteration ended in this chunk of 10 s for ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5: "
         "the first compile took longer, and a compile stopped midway is not cached; call again "
         "with a longer chunk"]
     for speed in (0.5, 1.5, 2.5, 3.5):
         log = (tmp_path / "runs" / f"ppo_{speed}" / "train.log").read_text()
         assert "\nit " not in log and "\nstopped " in log
+    # the stage table: one chunk of the experts, no env steps yet, on this machine's card
+    table = (tmp_path / "runs" / "train_all.md").read_text()
+    (row,) = [line for line in table.splitlines() if line.startswith("| experts |")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5" and cells[2] == "1" and cells[4] == "0"
+    assert 10 <= int(cells[3]) < 90 and cells[-1] == "cpu"
+    assert table in r.stdout

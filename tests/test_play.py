@@ -8,22 +8,23 @@ import subprocess
 import sys
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
 from conftest import REPO
 
-import ddqn_speed  # noqa: E402  (after conftest: sys.path holds the repository)
-import go1_env  # noqa: E402
+import go1_env  # noqa: E402  (after conftest: sys.path holds the repository)
 import play  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
+from dual_layer import policy, render, routes  # noqa: E402
 from terrain import TIERS  # noqa: E402
 
 
 @pytest.mark.filterwarnings("ignore:os.fork")  # subprocess.run forks and execs at once
 def test_video_is_written_and_decodes(tmp_path, cache_env):
-    """0.4 s (one decision) at 10 fps, 64 x 48 panels: an MP4 of 4 frames two panels wide, and a GIF
-    of 2 frames; the panels differ (their titles do) and are not blank."""
+    """0.4 s (one decision) at 10 fps, 64 x 48 panels: an MP4 of 4 frames two panels wide, and a
+    GIF of 2 frames; the panels differ (their titles do) and are not blank."""
     import imageio.v3 as iio
 
     gif = tmp_path / "media" / "route.gif"
@@ -55,11 +56,37 @@ def test_frame_qpos_interpolates_policy_steps():
     qpos[:, 0] = np.arange(steps) * 0.1  # 0.1 m per 0.02 s step
     yaw = np.linspace(0, 1.0, steps)
     qpos[:, 3], qpos[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
-    frames = play.frame_qpos(qpos, 0.02, 30, 0.2)
+    frames = render.frame_qpos(qpos, 0.02, 30, 0.2)
     assert frames.shape == (6, 19)
     np.testing.assert_allclose(frames[:, 0], np.arange(6) / 30 * 5.0, atol=1e-12)  # 5 m/s
     np.testing.assert_allclose(frames[3], qpos[5], atol=1e-12)  # t = 0.1 s is step 5
     np.testing.assert_allclose(np.linalg.norm(frames[:, 3:7], axis=1), 1.0)
+
+
+def test_the_scene_of_a_route_is_its_strip_of_the_map():
+    """render.scene with a route's points holds the map's heights around the route, in place,
+    and no more; without points the whole map."""
+    terrain = terrain_lib.make_terrain(routes.eval_env_config().terrain)
+    route = np.stack([np.linspace(4.0, 30.0, 50), np.full(50, 20.0)], -1)
+    part = render.strip(terrain, route, 4.0)
+    lo = np.round((np.asarray(part.origin) - terrain.origin) / terrain.scale).astype(int)
+    n = np.asarray(part.heights.shape)
+    np.testing.assert_array_equal(part.heights,
+                                  terrain.heights[lo[0]:lo[0] + n[0], lo[1]:lo[1] + n[1]])
+    low, high = np.asarray(part.origin), np.asarray(part.origin) + (n - 1) * terrain.scale
+    assert (low <= route.min(0) - 4.0).all() and (high >= route.max(0) + 4.0).all()
+    assert (n < np.asarray(terrain.heights.shape) / 2).any()  # a strip, not the map
+    whole, cropped = render.scene(terrain), render.scene(terrain, route, draft=True)
+    assert whole.hfield_nrow[0] * whole.hfield_ncol[0] == terrain.heights.size
+    assert cropped.hfield_nrow[0] * cropped.hfield_ncol[0] == part.heights.size
+    assert cropped.vis.quality.offsamples == 0 and whole.vis.quality.shadowsize == 4096
+    # a posed frame has its lights placed (mj_camlight), not only the headlight: the low sun
+    data = mujoco.MjData(cropped)
+    render.pose(cropped, data, np.concatenate([[4.0, 20.0, 0.4, 1, 0, 0, 0], np.zeros(12)]))
+    sun = np.array([0.5, 0.8, -0.6])
+    np.testing.assert_allclose(data.light_xdir[cropped.light("low_sun").id],
+                               sun / np.linalg.norm(sun), atol=1e-6)
+    np.testing.assert_allclose(data.xpos[1], [4.0, 20.0, 0.4])  # the trunk where qpos puts it
 
 
 def test_panel_text_reports_the_fall():
@@ -81,10 +108,8 @@ def test_panel_text_reports_the_fall():
 def test_env_is_evaluations():
     """The routes run in evaluate.py's env (the nominal robot: no domain randomisation or pushes;
     the starts, no resets); only the map seed and the route's length are play.py's own."""
-    import evaluate
-
     args = play.parse_args(["--map-seed", "1003", "--seconds", "4", "--noise-level", "0.5"])
-    want = evaluate.eval_env_config(0.5, args.difficulty)
+    want = routes.eval_env_config(0.5, args.difficulty)
     want = dataclasses.replace(want, episode_length_s=4.0,
                                terrain=dataclasses.replace(want.terrain, seed=1003))
     assert play.env_config(args) == want and want.randomize == "off"
@@ -94,31 +119,29 @@ def test_rollout_decides_on_the_selectors_period_and_observation():
     """A selector that decides every 10 policy steps (not the default 20) on the experts'
     observation and an 18-point look-ahead scan, its Q linear in the scan alone: over 1 s the
     dual layer's command holds between decisions, and each decision is the greedy command of Q on
-    ddqn_speed.selector_obs of the state at that step; on map 1008's stepping stones it changes."""
+    policy.selector_obs of the state at that step; on map 1008's stepping stones it changes."""
     args = play.parse_args(["--seconds", "1", "--map-seed", "1008"])
     cfg = play.env_config(args)
     terrain = terrain_lib.make_terrain(cfg.terrain)
     env = go1_env.Go1Env(cfg, terrain)
     params = env.make_params(terrain)
-    experts, actor_hidden, shipped = play.load_policies(args)
-    points = ddqn_speed.look_ahead_points(1.2, 0.2, (-0.15, 0.0, 0.15))
+    experts, shipped = play.load_policies(args)
+    points = policy.look_ahead_points(1.2, 0.2, (-0.15, 0.0, 0.15))
     size = go1_env.OBS_SIZE + len(points)
     kernel = np.zeros((size, len(TIERS)), np.float32)
     kernel[go1_env.OBS_SIZE:] = np.random.default_rng(2).normal(size=(len(points), len(TIERS)))
     sel = dataclasses.replace(
         shipped, params={"Dense_0": {"kernel": kernel, "bias": np.zeros(len(TIERS), np.float32)}},
-        normalizer=ddqn_speed.normalizer_init(size), q_hidden=(), look_ahead=points,
+        normalizer=policy.normalizer_init(size), q_hidden=(), look_ahead=points,
         decision_steps=10)
-    rollout = play.make_rollout(env, actor_hidden, sel, TIERS.index(3.5))
+    rollout = play.make_rollout(env, TIERS.index(3.5))
     state = play.start_states(env, params, 1, args.noise_seed)
-    trace = jax.device_get(rollout(params, experts, sel.params, sel.normalizer, state))
+    trace = jax.device_get(rollout(params, experts, sel.net, state))
     choice = trace["choice"][:, 0]
     assert choice.shape == (50,)  # 5 decisions of 10 steps, not 3 of 20
     before = np.concatenate([np.asarray(state.data.qpos)[None], trace["qpos"][:-1]])  # [50, 2, 19]
-    want = [int(np.argmax(ddqn_speed.q_values((), sel.params, sel.normalizer,
-                                              ddqn_speed.selector_obs(
-                                                  env, points, params, np.zeros(go1_env.OBS_SIZE),
-                                                  before[t, 0]))))
+    want = [int(np.argmax(policy.q_values((), sel.params, sel.normalizer, policy.selector_obs(
+                env, points, params, np.zeros(go1_env.OBS_SIZE), before[t, 0]))))
             for t in range(0, 50, 10)]
     assert np.array_equal(choice, np.repeat(want, 10)), (choice, want)
     assert len(set(want)) > 1, want  # the scan, not a constant, decides

@@ -10,7 +10,6 @@ script at its default settings and signal it before its first iteration is compi
 
 import csv
 import dataclasses
-import hashlib
 import json
 import math
 import re
@@ -35,20 +34,23 @@ from scipy import integrate, stats
 from conftest import check_tier_error, with_predated_fields
 import go1_env
 import ppo_expert
-from ppo_expert import Args, CheckpointError
+from dual_layer import run as run_lib
+from dual_layer.policy import load_policy, policy_action
+from dual_layer.run import CheckpointError, read_blob, write_blob
+from ppo_expert import Args
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = dict(speed=0.5, num_envs=4, num_steps=4, num_minibatches=1, log_every_s=0.0,
+TINY = dict(speed=0.5, num_envs=4, num_steps=4, num_minibatches=1,
             actor_hidden=(32, 32), critic_hidden=(32, 32))
 TINY_FLAGS = ["--speed", "0.5", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
-              "--log-every-s", "0", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
+              "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
               "--allow-cpu"]
 STEPS = 16  # env steps per iteration: 4 robots x 4 steps
 
 
 def flat_payload(path) -> dict:
     """Every array a checkpoint restores from (params, optimizer, normaliser, lr, key, ...), flat."""
-    p = ppo_expert.read_blob(path)
+    p = read_blob(path)
     tree = {k: p[k] for k in ("params", "opt_state", "normalizer", "lr", "command_range", "key",
                               "iteration")}
     return {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(tree).items()}
@@ -247,15 +249,15 @@ def test_resume_continues_exactly(ppo_runs):
                 assert float(rr[k]) == pytest.approx(float(r4[k]), rel=1e-6, abs=1e-9, nan_ok=True), k
     # provenance: both runs, in order, each with its command, commit, card and wall time, and the
     # totals of the whole run
-    meta = json.loads(ppo_expert.read_blob(ppo_runs.resumed / "checkpoint.msgpack")["meta"])
+    meta = json.loads(read_blob(ppo_runs.resumed / "checkpoint.msgpack")["meta"])
     first, second = meta["runs"]
     assert "--resume" not in first["command"] and "--resume" in second["command"]
-    assert first["device"] == second["device"] == "cpu"
+    assert first["device"] == second["device"] == run_lib.machine()
     assert all(re.fullmatch(r"[0-9a-f]{7,40}(-dirty)?|unknown", r["commit"]) for r in (first, second))
     assert first["wall_time_s"] > 0 and second["wall_time_s"] > 0
     assert meta["wall_time_s"] == pytest.approx(first["wall_time_s"] + second["wall_time_s"], abs=0.11)
     assert meta["env_steps"] == 4 * STEPS and meta["iteration"] == 4
-    assert ppo_expert.load_policy(ppo_runs.resumed / "policy.msgpack").meta == meta
+    assert load_policy(ppo_runs.resumed / "policy.msgpack").meta == meta
 
 
 def test_resume_without_envstate_starts_fresh_episodes(ppo_runs, run_train, tmp_path, monkeypatch):
@@ -263,18 +265,19 @@ def test_resume_without_envstate_starts_fresh_episodes(ppo_runs, run_train, tmp_
     d = tmp_path / "no_envstate"
     shutil.copytree(ppo_runs.two, d)
     (d / "envstate.msgpack").unlink()
-    monkeypatch.setattr(ppo_expert, "device_name", lambda: "NVIDIA H200")
+    here = run_lib.machine()
+    monkeypatch.setattr(run_lib, "machine", lambda: "NVIDIA H200")
     record = []
     out = run_train(ppo_expert, Args(**TINY, total_timesteps=3 * STEPS, resume=str(d / "checkpoint.msgpack")),
                     record)
     assert "the robots start fresh episodes" in out
     assert int(record[-1].iteration) == 3
-    meta = ppo_expert.load_policy(d / "policy.msgpack").meta
-    assert [r["device"] for r in meta["runs"]] == ["cpu", "NVIDIA H200"]
-    before = ppo_expert.load_policy(ppo_runs.two / "policy.msgpack").meta
+    meta = load_policy(d / "policy.msgpack").meta
+    assert [r["device"] for r in meta["runs"]] == [here, "NVIDIA H200"]
+    before = load_policy(ppo_runs.two / "policy.msgpack").meta
     assert meta["runs"][0] == before["runs"][0]  # the earlier run's entry is kept as it was
     assert meta["wall_time_s"] > before["wall_time_s"]
-    saved = ppo_expert.read_blob(ppo_runs.two / "envstate.msgpack")["state"]
+    saved = read_blob(ppo_runs.two / "envstate.msgpack")["state"]
     assert saved["obs"].shape == (4, 235)  # the file it lacked held the robots of iteration 2
 
 
@@ -286,16 +289,17 @@ def test_a_resume_runs_the_program_of_a_fresh_run(ppo_runs):
     init, _ = ppo_expert.make_train(args, env, ppo_expert.make_mesh())
     fresh = init(jax.random.PRNGKey(args.seed), env_params)
     ckpt = ppo_runs.two / "checkpoint.msgpack"
-    restored, exact = ppo_expert.restore_train_state(ppo_expert.read_blob(ckpt),
-                                                     ckpt.with_name("envstate.msgpack"), fresh, env_params)
+    restored, robots = run_lib.restore(fresh, read_blob(ckpt), ppo_expert.SAVED,
+                                       ckpt.with_name("envstate.msgpack"),
+                                       lambda s: go1_env.expand_state(env_params, s))
     kinds = lambda ts: [(x.dtype, x.shape, x.weak_type) for x in jax.tree.leaves(ts)]  # noqa: E731
-    assert exact and kinds(restored) == kinds(fresh)
+    assert robots is not None and kinds(restored) == kinds(fresh)
 
 
 def test_resume_names_the_env_settings_that_differ(ppo_runs):
     """A resume runs with the command line's env settings; the ones that differ from the file's are
     named (a handover setting not passed again would silently fall back to its default)."""
-    payload = ppo_expert.read_blob(ppo_runs.two / "checkpoint.msgpack")
+    payload = read_blob(ppo_runs.two / "checkpoint.msgpack")
     args = Args(**TINY)
     assert ppo_expert.env_changes(payload, args) == []
     env = dataclasses.replace(args.env, start_speed_max=3.5,
@@ -310,14 +314,14 @@ def test_save_load_gives_the_identical_action(ppo_runs, tmp_path):
     alone = tmp_path / "alone" / "policy.msgpack"  # the light file needs nothing beside it
     alone.parent.mkdir()
     shutil.copy(ppo_runs.four / "policy.msgpack", alone)
-    policy = ppo_expert.load_policy(alone, expect_tier=0.5)
+    policy = load_policy(alone, expect_tier=0.5)
     assert policy.tier == 0.5 and policy.actor_hidden == (32, 32) and policy.env_config["tier"] == 0.5
     assert float(ts.normalizer.count) > 4 * STEPS - 1  # the normaliser has seen the rollouts: it matters here
     rng = np.random.default_rng(3)
     obs = np.concatenate([np.asarray(ts.env_state.obs), rng.normal(size=(4, 235))]).astype(np.float32)
     actor, _ = ppo_expert.make_networks(TINY["actor_hidden"], TINY["critic_hidden"])
     want = actor.apply({"params": ts.params["actor"]}, ppo_expert.normalize(ts.normalizer, jnp.asarray(obs)))
-    got = ppo_expert.policy_action(policy.actor_hidden, policy.params, policy.normalizer, jnp.asarray(obs))
+    got = policy_action(policy.actor_hidden, policy.params, policy.normalizer, jnp.asarray(obs))
     assert got.shape == (8, 12)
     np.testing.assert_array_equal(got, want)
     assert float(jnp.abs(got).max()) > 0
@@ -346,15 +350,15 @@ def test_script_end_to_end(cli_run, ppo_runs):
     for k in ("charts/episodic_return", "charts/SPS", "losses/value_loss", "losses/policy_loss",
               "losses/approx_kl", "reward/tracking_lin_vel", "curriculum/command_max"):
         assert np.isfinite([float(r_[k]) for r_ in rows]).all(), k
-    policy = ppo_expert.load_policy(out / "policy.msgpack", expect_tier=0.5)
+    policy = load_policy(out / "policy.msgpack", expect_tier=0.5)
     assert policy.tier == 0.5 and policy.actor_hidden == (32, 32)
     with pytest.raises(CheckpointError, match="is the 0.5 m/s expert, expected the 1.5 m/s one"):
-        ppo_expert.load_policy(out / "policy.msgpack", expect_tier=1.5)
+        load_policy(out / "policy.msgpack", expect_tier=1.5)
     # the recorded command line is the one that ran, and parses back into the same Args
     want = Args(**TINY, total_timesteps=2 * STEPS, out_dir=str(out), allow_cpu=True)
     (run,) = policy.meta["runs"]
     command = run["command"]
-    assert command == ppo_expert.command_line(want) and run["device"] == "cpu"
+    assert command == ppo_expert.command_line(want) and run["device"] == run_lib.machine()
     assert run["wall_time_s"] == policy.meta["wall_time_s"] > 0
     assert tyro.cli(Args, args=shlex.split(command)[2:]) == want
     # the flags parse into the same Args as the in-process run of two iterations: same result
@@ -402,7 +406,7 @@ def test_shipped_expert_is_a_light_policy_file(speed):
     path = REPO / "assets" / "experts" / str(speed) / "policy.msgpack"
     assert path.stat().st_size <= 1_500_000
     assert not (path.parent / "checkpoint.msgpack").exists()  # critic and optimiser stay out of git
-    policy = ppo_expert.load_policy(path, expect_tier=speed)
+    policy = load_policy(path, expect_tier=speed)
     assert policy.actor_hidden == (512, 256, 128) and policy.env_config["tier"] == speed
     # made by the tier's recipe (`python ppo_expert.py --speed S`, resumed in chunks), run to its end
     recipe = Args(speed=speed)
@@ -419,7 +423,7 @@ def test_shipped_expert_is_a_light_policy_file(speed):
     rows = read_log(path.parent / "log.csv")  # the shipped log ends where the policy does
     assert int(rows[-1]["iteration"]) == meta["iteration"] - 1 and int(rows[-1]["env_steps"]) == meta["env_steps"]
     obs = np.random.default_rng(0).normal(size=(3, 235)).astype(np.float32)
-    action = ppo_expert.policy_action(policy.actor_hidden, policy.params, policy.normalizer, jnp.asarray(obs))
+    action = policy_action(policy.actor_hidden, policy.params, policy.normalizer, jnp.asarray(obs))
     assert action.shape == (3, 12) and np.isfinite(np.asarray(action)).all()
 
 
@@ -468,9 +472,9 @@ def test_overwrite_replaces_the_run(ppo_runs, tmp_path, run_train):
     assert sorted(after) == sorted(ppo_expert.RUN_FILES)
     assert all(after[name] != before[name] for name in before)
     assert [r["iteration"] for r in read_log(d / "log.csv")] == ["0"]  # none of the old rows
-    meta = ppo_expert.load_policy(d / "policy.msgpack").meta
+    meta = load_policy(d / "policy.msgpack").meta
     assert meta["iteration"] == 1 and len(meta["runs"]) == 1 and "--overwrite" in meta["runs"][0]["command"]
-    assert ppo_expert.read_blob(d / "envstate.msgpack")["iteration"] == 1
+    assert read_blob(d / "envstate.msgpack")["iteration"] == 1
 
 
 def test_cpu_training_is_refused_without_allow_cpu(tmp_path, capsys):
@@ -521,7 +525,7 @@ def test_truncated_or_corrupt_file_is_refused(ppo_runs, tmp_path, name):
         paths[case] = tmp_path / case / name
         paths[case].parent.mkdir()
         paths[case].write_bytes(data)
-    load = {"policy.msgpack": lambda p: ppo_expert.load_policy(p, expect_tier=0.5),
+    load = {"policy.msgpack": lambda p: load_policy(p, expect_tier=0.5),
             "checkpoint.msgpack": lambda p: ppo_expert.read_checkpoint(p, Args(**TINY))}[name]
     load(paths["good"])
     for case, expected in (("truncated", "truncated or corrupt"), ("flipped", "truncated or corrupt"),
@@ -537,13 +541,13 @@ def test_truncated_or_corrupt_file_is_refused(ppo_runs, tmp_path, name):
 def test_each_file_kind_refuses_the_other(ppo_runs):
     ckpt, policy = ppo_runs.two / "checkpoint.msgpack", ppo_runs.two / "policy.msgpack"
     with pytest.raises(CheckpointError) as e:
-        ppo_expert.load_policy(ckpt)
+        load_policy(ckpt)
     assert str(e.value) == (f"{ckpt} is not an expert policy file: it is a training checkpoint (for "
                             "--resume); load the policy.msgpack written beside it")
     with pytest.raises(CheckpointError, match=f"cannot resume {policy}: it is an expert policy file"):
         ppo_expert.read_checkpoint(policy, Args(**TINY))
     with pytest.raises(CheckpointError, match="is not an expert policy file: it is of format"):
-        ppo_expert.load_policy(ppo_runs.two / "envstate.msgpack")
+        load_policy(ppo_runs.two / "envstate.msgpack")
     assert policy.stat().st_size < ckpt.stat().st_size / 2  # no critic, no optimiser
 
 
@@ -551,9 +555,9 @@ def test_nan_stops_a_resumed_run_and_keeps_its_checkpoint(ppo_runs, tmp_path, ru
     d = tmp_path / "run"
     shutil.copytree(ppo_runs.two, d)
     ckpt = d / "checkpoint.msgpack"
-    payload = ppo_expert.read_blob(ckpt)
+    payload = read_blob(ckpt)
     payload["lr"] = float("nan")  # the next update turns every parameter into NaN
-    ppo_expert.write_blob(ckpt, payload)
+    write_blob(ckpt, payload)
     before = files(d)
     with pytest.raises(SystemExit) as e:
         run_train(ppo_expert, Args(**TINY, total_timesteps=4 * STEPS, resume=str(ckpt)))
@@ -626,12 +630,12 @@ def test_sigterm_checkpoints_the_initial_state(stopped_run, tmp_path):
         in stopped_run.text
     payload = ppo_expert.read_checkpoint(out / "checkpoint.msgpack", Args())
     assert payload["iteration"] == 0
-    assert ppo_expert.read_blob(out / "envstate.msgpack")["state"]["obs"].shape == (Args().num_envs, 235)
+    assert read_blob(out / "envstate.msgpack")["state"]["obs"].shape == (Args().num_envs, 235)
     # at the default widths the light file stays small and loads on its own
     assert (out / "policy.msgpack").stat().st_size <= 1_500_000
     alone = tmp_path / "policy.msgpack"
     shutil.copy(out / "policy.msgpack", alone)
-    policy = ppo_expert.load_policy(alone, expect_tier=2.5)
+    policy = load_policy(alone, expect_tier=2.5)
     assert policy.actor_hidden == Args().actor_hidden
     assert [r["command"] for r in policy.meta["runs"]] == [f"python ppo_expert.py --speed 2.5 --out-dir {out} --allow-cpu"]
     kernel = payload["params"]["actor"]["Dense_0"]["kernel"]
@@ -653,9 +657,9 @@ def test_second_sigterm_exits_at_once(stopped_run, tmp_path, cache_env):
     # and what is there is complete
     fresh = tmp_path / "fresh"
     p, _ = start_until_ready(cache_env, "--allow-cpu", "--out-dir", str(fresh))
-    rest, seconds = signal_and_wait(p, [0.0, ppo_expert.STOP_GRACE_S + 0.3])
+    rest, seconds = signal_and_wait(p, [0.0, run_lib.STOP_GRACE_S + 0.3])
     assert p.returncode in (0, 128 + signal.SIGTERM) and seconds < 10, rest
     names = sorted(p.name for p in fresh.iterdir()) if fresh.exists() else []
     assert not [n for n in names if n.endswith(".tmp")], names
     for name in names:
-        ppo_expert.read_blob(fresh / name)
+        read_blob(fresh / name)
