@@ -178,7 +178,10 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
                      f"{r['std_over_maps_m']:.1f} | {paper[1]} | "
                      f"{r['falls']} / {r['routes']} | {r['mean_command_mps']:.2f} |")
     best = max(results.values(), key=lambda r: r["mean_m"])
-    lines += ["", f"Best: method {best['method']} ({best['mean_m']:.1f} m). Checkpoints: " +
+    lines += ["", f"Furthest in this run: method {best['method']} ({best['mean_m']:.1f} m); an "
+              "order within a few tenths of a metre moves with the machine and the noise seed "
+              "(scripts/ablation.py pairs the selectors with the fixed commands over noise "
+              "seeds). Checkpoints: " +
               ", ".join(f"{k} {v[:12]}" for k, v in meta["checkpoints"].items())]
     variants = {m: meta["variants"][m - 7] for m in results if m >= 7}
     if variants:
