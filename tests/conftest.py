@@ -62,7 +62,7 @@ LONGEST_FIRST = ("test_ddqn.py", "test_ppo.py", "test_evaluate.py", "test_pipeli
                  "test_env.py", "test_play.py", "test_deploy.py", "test_engines.py")
 
 
-def pytest_collection_modifyitems(session, config, items):
+def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
 
