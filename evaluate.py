@@ -56,7 +56,6 @@ from __future__ import annotations
 import datetime
 import io
 import json
-import os
 import sys
 import textwrap
 import time
@@ -65,9 +64,9 @@ from functools import partial
 from pathlib import Path
 from typing import ClassVar, Literal, Optional, Sequence
 
-if "xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
-    os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
-                                                     "--xla_gpu_deterministic_ops=true")))
+import dual_layer  # noqa: E402  (imports nothing heavy: it runs before JAX starts)
+
+dual_layer.deterministic_gpu_ops()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -721,13 +721,16 @@ class Go1Env:
         err = wrap_angle(heading - yaw_of(qpos[3:7]))
         return jnp.clip(self.cfg.heading_gain * err, -self.cfg.max_yaw_rate, self.cfg.max_yaw_rate)
 
-    def set_command(self, state: State, vx: jax.Array) -> State:
-        """Set the forward-speed command (m/s) of a running episode; the observation follows.
+    def set_command(self, state: State, vx: jax.Array, where=True) -> State:
+        """Set the forward-speed command (m/s) of a running episode where `where` (a [] bool);
+        the observation follows. Only the command and the observation change, so a masked set
+        costs two selects, not one over the whole state.
 
         Inside jit the value is not range-checked (use `check_command` on the host)."""
         command = state.command.at[0].set(vx)
         obs = state.obs.at[9].set(vx * self.command_scale[0])
-        return state.replace(command=command, obs=obs)
+        return state.replace(command=jnp.where(where, command, state.command),
+                             obs=jnp.where(where, obs, state.obs))
 
     def sample_command(self, params: EnvParams, key) -> jax.Array:
         lo, hi = params.command_range[0], params.command_range[1]

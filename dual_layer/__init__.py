@@ -9,3 +9,14 @@
 No script imports another script: each imports these and the ground below them (`terrain`,
 `go1_env`).
 """
+
+import os
+
+
+def deterministic_gpu_ops() -> None:
+    """Add XLA's deterministic GPU ops to XLA_FLAGS (unless XLA_FLAGS names them already), so that
+    an evaluation repeats bit for bit on a GPU too: MJX's scatter-adds then sum in a fixed order
+    instead of with atomic additions. Call it before JAX starts; training leaves them off."""
+    if "xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
+                                                         "--xla_gpu_deterministic_ops=true")))

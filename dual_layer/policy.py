@@ -274,9 +274,8 @@ def dual_layer_action(env: go1_env.Go1Env, experts: Experts, state: go1_env.Stat
     `decide` ([] or [R] bool) the speed command becomes SPEEDS[command] (the observation follows);
     then each robot's expert (`expert`, [R] tier index) acts on its observation. Returns the state
     with its command and the actions [R, 12]."""
-    commanded = jax.vmap(env.set_command)(state, SPEEDS[command])
-    state = jax.tree.map(lambda new, old: jnp.where(_rows(decide, new), new, old), commanded,
-                         state)
+    decide = jnp.broadcast_to(decide, jnp.shape(command))
+    state = jax.vmap(env.set_command)(state, SPEEDS[command], decide)
     return state, expert_action(experts, expert, state.obs)
 
 
@@ -288,12 +287,6 @@ def dual_layer_step(env: go1_env.Go1Env, params, experts: Experts, state: go1_en
     state, action = dual_layer_action(env, experts, state, command, expert, decide)
     step = physics or jax.vmap(env.step, (None, 0, 0))
     return step(params, state, action)
-
-
-def _rows(mask, leaf):
-    """mask [] or [R], shaped to broadcast against a leaf [R, ...]."""
-    mask = jnp.asarray(mask)
-    return mask.reshape(mask.shape + (1,) * (leaf.ndim - mask.ndim))
 
 
 # ----------------------------------------------------------------------------------------------

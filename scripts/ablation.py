@@ -15,17 +15,16 @@ settings. Like evaluate.py it turns on XLA's deterministic GPU ops, so a run rep
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal, Optional, Sequence
 
-if "xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
-    os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
-                                                     "--xla_gpu_deterministic_ops=true")))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import dual_layer  # noqa: E402  (imports nothing heavy: it runs before JAX starts)
+
+dual_layer.deterministic_gpu_ops()
 
 import json  # noqa: E402
 

@@ -35,16 +35,16 @@ from typing import Callable, Optional
 
 # CPU only, and no device-count flags: a later test forces host devices in its own subprocess.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# evaluate.py adds XLA's deterministic GPU ops to XLA_FLAGS when imported (at collection); set
-# here before JAX starts, the flags of this process's compiler are those that its script
-# subprocesses (`cache_env`) start with, so that they load its compiled programs from the cache.
-if "xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
-                                                     "--xla_gpu_deterministic_ops=true")))
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+import dual_layer  # noqa: E402
+
+# evaluate.py adds XLA's deterministic GPU ops to XLA_FLAGS when imported (at collection); added
+# here before JAX starts, this process's compiler runs with the flags its script subprocesses
+# (`cache_env`) start with, so that they load its compiled programs from the cache.
+dual_layer.deterministic_gpu_ops()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -722,6 +722,13 @@ def test_set_command_changes_obs_and_command(eval_env, eval_start):
     after = eval_env.step(eval_env.params, out, jnp.zeros((N, 12)))
     np.testing.assert_allclose(np.asarray(after.command)[:, 0], 1.7)
     np.testing.assert_allclose(np.asarray(after.obs)[:, 9], 3.4, rtol=1e-6)
+    # masked: the robots where it is False keep their command and observation, bit for bit
+    mask = jnp.arange(N) % 2 == 0
+    half = jax.vmap(eval_env.env.set_command)(state, vx, mask)
+    for field in ("command", "obs"):
+        new, old, full = (np.asarray(getattr(s, field)) for s in (half, state, out))
+        np.testing.assert_array_equal(new[0::2], full[0::2], err_msg=field)
+        np.testing.assert_array_equal(new[1::2], old[1::2], err_msg=field)
 
 
 def test_check_command_range(eval_env):
