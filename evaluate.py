@@ -53,6 +53,7 @@ before it imports this module runs without them.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import io
 import json
@@ -75,15 +76,18 @@ import numpy as np  # noqa: E402
 import go1_env  # noqa: E402
 import terrain as terrain_lib  # noqa: E402
 from dual_layer import run as run_lib  # noqa: E402
-from dual_layer.policy import load_policy, policy_action  # noqa: E402
+from dual_layer.policy import (DECISION_STEPS, load_experts, load_policy,  # noqa: E402
+                               policy_action)
 from dual_layer.render import render_frames  # noqa: E402
 from dual_layer.routes import (CHECKPOINT_ERRORS, EXPERT_DIR, PAPER_TABLE4,  # noqa: E402
                                SELECTOR_DIR, SELECTOR_FOUR, SELECTOR_SINGLE, MujocoEngine,
                                Plan, check_chunks, check_difficulty, check_variants,
-                               difficulty_text, draw_tiles, engine_info, first_column_start,
-                               last_step, load_policies, md_head, own_terrain_start,
-                               physics_text, print_progress, report_env_config, run_meta,
-                               run_methods, stack_params)
+                               difficulty_text, draw_tiles, engine_info, eval_env_config,
+                               first_column_start, last_step, load_policies, md_head,
+                               merge_seeds, own_terrain_start, paired_lead, paired_verdict,
+                               physics_text, print_progress, report_env_config, rule_bound,
+                               run_meta, run_methods, run_rollout, run_rules, stack_params,
+                               stacked_maps, tile_class, walking_steps)
 from dual_layer.run import CheckpointError, pyplot, read_column, running_mean  # noqa: E402
 from go1_env import EnvError  # noqa: E402
 from terrain import TERRAIN_TYPES, TIERS  # noqa: E402
@@ -132,6 +136,10 @@ class Args:
     the same under every evaluation setting."""
     expert: Optional[str] = None
     """Report this one expert (a policy.msgpack) instead of running Table 4."""
+    crossing: bool = False
+    """Instead of Table 4, the crossing report (crossing.md): whether slowing down can pay, from
+    each expert's falls and time on one tile of each class after a handover from 3.5 m/s, and
+    the terrain-type rules' bound on Table 4's routes (CPU: about 20 minutes)."""
     track_speed: bool = False
     """Also report each of the four experts, as --expert does, into speed_tracking.md."""
     expert_episodes: int = 256
@@ -142,9 +150,10 @@ class Args:
     noise_level: float = 1.0
     """Observation noise, in units of the training noise (legged_gym's noise scales): 1 = the
     sensor model every expert trained with; 0 = exact observations."""
-    noise_seed: int = 0
-    """Seed of the observation noise; robot (map, route) draws the same noise key under every
-    method."""
+    noise_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    """Seeds of the observation noise, one episode of every route per seed; robot (map, route)
+    draws the same noise key under every method, so that methods compare over (map, seed)
+    pairs."""
     difficulty: tuple[float, float] = (0.0, 1.0)
     """Range of the evaluation tiles' difficulty, uniform per tile: (0, 1) = the range the experts'
     curricula span (the paper's test tiles); (1, 1) = every tile at its Table 2 row's full
@@ -153,7 +162,7 @@ class Args:
     RANGES: ClassVar[dict] = dict(
         seeds=(min(terrain_lib.EVAL_SEEDS), 2**31 - 1), methods=(1, 6), episodes=(1, 7),
         expert_episodes=(1, 65536), chunks=(1, 25), noise_level=(0.0, 10.0),
-        noise_seed=(0, 2**31 - 1), difficulty=(0.0, 1.0), workers=(1, 1024))
+        noise_seeds=(0, 2**31 - 1), difficulty=(0.0, 1.0), workers=(1, 1024))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -162,9 +171,11 @@ class Args:
 
 def write_table(results: dict, out: Path, meta: dict) -> str:
     """table4.md, table4.json and breakdown.md into `out`; returns table4.md's text."""
+    seeds = meta["noise_seeds"]
     lines = [f"Table 4: distance walked forward in 10 s, mean +- std over {meta['maps']} "
-             f"evaluation maps (seeds {meta['seeds'][0]}..{meta['seeds'][-1]}), "
-             f"{meta['routes_per_map']} routes per map, observation noise "
+             f"evaluation maps (seeds {meta['seeds'][0]}..{meta['seeds'][-1]}; each map's mean "
+             f"over its {meta['routes_per_map']} routes and {len(seeds)} noise seed"
+             f"{'s' if len(seeds) > 1 else ''}), observation noise "
              f"{meta['noise_level']:g} x training noise"
              + difficulty_text(meta["difficulty"]) + ". Physics: "
              + physics_text(meta["engine"]) + ".",
@@ -176,12 +187,18 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
         lines.append(f"| {m} | {r['description']} | {paper[0]} | {r['mean_m']:.1f} +- "
                      f"{r['std_over_maps_m']:.1f} | {paper[1]} | "
                      f"{r['falls']} / {r['routes']} | {r['mean_command_mps']:.2f} |")
-    best = max(results.values(), key=lambda r: r["mean_m"])
-    lines += ["", f"Furthest in this run: method {best['method']} ({best['mean_m']:.1f} m); an "
-              "order within a few tenths of a metre moves with the machine and the noise seed "
-              "(scripts/ablation.py pairs the selectors with the fixed commands over noise "
-              "seeds). Checkpoints: " +
-              ", ".join(f"{k} {v[:12]}" for k, v in meta["checkpoints"].items())]
+    leads = [(m, lead) for m, r in results.items() for lead in r.get("lead", ())]
+    if leads:
+        pairs = leads[0][1]["pairs"]
+        lines += ["", f"Paired over the {pairs} (map, noise seed) pairs (each pair's mean over "
+                  "its routes; mean +- standard error; 'ahead' or 'behind' where two standard "
+                  "errors leave out 0, else 'no order'): " + "; ".join(
+                      f"method {m} - method {d['over']}"
+                      + (" (the furthest fixed command)" if d["over"] <= 4 else "")
+                      + f": {d['mean_m']:+.2f} +- {d['se_m']:.2f} m, {d['verdict']}"
+                      for m, d in leads) + "."]
+    lines += ["", "Checkpoints: " + ", ".join(f"{k} {v[:12]}"
+                                            for k, v in meta["checkpoints"].items())]
     variants = {m: meta["variants"][m - 7] for m in results if m >= 7}
     if variants:
         lines += ["", "Selectors of the methods beyond the paper's, trained by: " + "; ".join(
@@ -221,6 +238,23 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
         breakdown.append("No method fell.")
     (out / "breakdown.md").write_text("\n".join(breakdown) + "\n")
     return text
+
+
+def paired_leads(plan: Plan, dist, results: dict) -> dict:
+    """{method: [lead]} for each selector's method (5 and up): its lead over the furthest fixed
+    command among methods 1-4 run, and method 6's over method 5, each {"over", "mean_m", "se_m",
+    "pairs", "verdict"} over (map, noise seed) pairs (paired_lead, paired_verdict). dist [seeds,
+    maps, R] per robot of `plan`; every method walks the same routes in the same order."""
+    fixed = [m for m in results if m <= 4]
+    best = [max(fixed, key=lambda m: results[m]["mean_m"])] if fixed else []
+    out = {}
+    for m in (m for m in results if m >= 5):
+        out[m] = []
+        for k in best + ([5] if m == 6 and 5 in results else []):
+            lead, se, pairs = paired_lead(dist[..., plan.method == m], dist[..., plan.method == k])
+            out[m].append({"over": k, "mean_m": lead, "se_m": se, "pairs": pairs,
+                           "verdict": paired_verdict(lead, se)})
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -683,6 +717,142 @@ def speed_report(args: Args, out: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# The crossing report: can slowing down pay?
+# ----------------------------------------------------------------------------------------------
+
+CROSSING_EPISODE_S = 20.0
+"""Episode of the crossing report (s): the 0.5 m/s expert needs about 15 s for a tile."""
+CROSSING_TARGET = {"own_falls": 0.15, "fast_ratio": 3.0}
+"""On the 0.5 and 1.5 m/s rows' obstacles and stepping stones, the row's own expert falls on at
+most 15% of the tiles it crosses, the 3.5 m/s expert on at least 3 times as many."""
+
+
+def crossing_counts(trace: dict, fell, size: float, dt: float) -> np.ndarray:
+    """[maps, R, 4]: per robot whether it fell before the tile's far edge, whether it crossed it,
+    the time from the near edge to the far edge (s, 0 if it did not cross) and whether it fell
+    before the near edge. trace: run_rollout's, on the crossing layout (the tile spans x in [size,
+    2 size)); fell [maps, R]."""
+    x, walking = trace["qpos"][..., 0], walking_steps(trace["alive"])
+    near, far = walking & (x >= size), walking & (x >= 2 * size)
+    crossed = far.any(axis=0)
+    time_s = np.where(crossed, (far.argmax(axis=0) - near.argmax(axis=0)) * dt, 0.0)
+    return np.stack([fell & ~crossed, crossed, time_s, fell & ~near.any(axis=0)], axis=-1)
+
+
+def crossing_report(args: Args, out: Path) -> dict:
+    """crossing.md / .json: can slowing down pay with these experts on this ground? Each expert
+    crosses one tile of every class (type x Table 2 row: the crossing layout, maps of --seeds,
+    tiles at --difficulty), entering as method 6's robots would: the robot starts on the flat
+    tile before it, its trunk moving at HANDOVER_SPEED, the 3.5 m/s expert runs it up, and from
+    the first 0.4 s decision within reach of the tile (HANDOVER_SPEED x 0.4 s of its near edge)
+    the expert under test drives it at its own speed command. Per expert and class: falls before
+    the far edge per tile (the handover included), and the time from the near edge to the far
+    one. Then the rule bound: the terrain-type rules on Table 4's routes (routes.RULES), the
+    furthest against the furthest fixed command, paired over (map, noise seed). Both in the
+    engine of --engine, one episode per noise seed."""
+    t0 = time.time()
+    experts, files = load_experts(args.expert_dir, TIERS)
+    base = eval_env_config(args.noise_level, args.difficulty)
+    cfg = dataclasses.replace(base, episode_length_s=CROSSING_EPISODE_S,
+                              terrain=dataclasses.replace(base.terrain, layout="crossing"))
+    env, params, terrains = stacked_maps(cfg, args.seeds)
+    columns = terrains[0].tile_types.shape[1]
+    tested = np.repeat(np.arange(len(TIERS)), columns)  # robot r: expert tested[r], column r % 16
+    none = np.full(tested.size, -1)
+    plan = Plan(method=tested, route=np.tile(np.arange(columns), len(TIERS)), fixed=none,
+                selector=none, expert=none, every=np.ones_like(tested))
+    size, reach = cfg.terrain.tile_size, HANDOVER_SPEED * DECISION_STEPS * cfg.ctrl_dt
+
+    def handover(params, state):  # [maps, R]: the fast expert until the tile is within reach
+        near = state.data.qpos[..., 0] + reach >= size
+        return jnp.where(near, jnp.asarray(tested), TIERS.index(HANDOVER_SPEED))
+
+    mujoco = args.engine == "mujoco"
+    sim = MujocoEngine(env, terrains, tested.size, args.workers) if mujoco else None
+    physics = engine_info(args.engine, env.mj_model)
+    print(f"crossing: {len(TIERS)} experts x {columns} tile classes x {len(args.seeds)} maps, "
+          f"noise seeds {', '.join(map(str, args.noise_seeds))}{difficulty_text(args.difficulty)}"
+          f"; {physics_text(physics)}", flush=True)
+    counts = np.zeros((len(TIERS), columns, 5))  # robots, falls, crossed, time, falls before
+    for walk, trace in run_rollout(env, plan, params, experts, {}, args.chunks, args.noise_seeds,
+                                   handover, sim, start_speed=HANDOVER_SPEED):
+        c = crossing_counts(trace, walk.fell, size, cfg.ctrl_dt).sum(axis=0)  # [R, 4]
+        np.add.at(counts, (tested, plan.route), np.concatenate([np.ones((tested.size, 1)), c], 1))
+    classes = [tile_class(*terrain_lib.crossing_class(j)) for j in range(columns)]
+    table = {f"{s}": {name: {"tiles": int(n), "falls": int(f), "crossed": int(x),
+                             "mean_cross_s": float(t / x) if x else None,
+                             "falls_before_the_tile": int(b)}
+                      for name, (n, f, x, t, b) in zip(classes, counts[e])}
+             for e, s in enumerate(TIERS)}
+    hazards = [tile_class(k, r) for r in (0, 1) for k in (terrain_lib.OBSTACLES,
+                                                          terrain_lib.STEPPING)]
+    # falls / tiles pooled over (expert, class) pairs: each row's own expert, the fast one
+    rate = lambda pairs: (sum(table[s][n]["falls"] for s, n in pairs)  # noqa: E731
+                          / max(sum(table[s][n]["tiles"] for s, n in pairs), 1))
+    own = rate([("0.5", n) for n in hazards[:2]] + [("1.5", n) for n in hazards[2:]])
+    fast = rate([(f"{HANDOVER_SPEED}", n) for n in hazards])
+    met = own <= CROSSING_TARGET["own_falls"] and fast >= CROSSING_TARGET["fast_ratio"] * own
+    print("rule bound on Table 4's routes: ", end="")
+    bound = rule_bound(list(run_rules(experts, args.seeds, args.episodes, args.noise_seeds,
+                                      noise_level=args.noise_level, difficulty=args.difficulty,
+                                      engine=args.engine, workers=args.workers,
+                                      chunks=args.chunks)))
+    meta = {"what": "falls and time per tile crossed after a handover, per expert and tile class; "
+                    "the terrain-type rules' bound", "seeds": list(args.seeds),
+            "noise_seeds": list(args.noise_seeds), "noise_level": args.noise_level,
+            "difficulty": list(args.difficulty), "handover_speed": HANDOVER_SPEED,
+            "handover_reach_m": reach, "episode_s": CROSSING_EPISODE_S, "engine": physics,
+            "checkpoints": {f"expert {f['speed']}": f["sha256"] for f in files},
+            "command": command_line(args), "commit": run_lib.git_commit(),
+            "machine": run_lib.machine(), "date": datetime.date.today().isoformat(),
+            "wall_time_s": round(time.time() - t0, 1)}
+    verdict = {"own_falls": own, "fast_falls": fast, "target": CROSSING_TARGET, "met": bool(met)}
+    text = crossing_text(table, classes, verdict, bound, meta)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "crossing.md").write_text(text)
+    (out / "crossing.json").write_text(json.dumps(
+        {"meta": meta, "experts": table, "hazards": verdict, "rule_bound": bound}, indent=1))
+    print("\n" + text + f"\nwrote {out}/crossing.md in {time.time() - t0:.0f} s")
+    return {"experts": table, "hazards": verdict, "rule_bound": bound}
+
+
+def crossing_text(table: dict, classes: list, verdict: dict, bound: dict, meta: dict) -> str:
+    n = len(meta["seeds"]) * len(meta["noise_seeds"])
+    lines = [f"Crossing one tile after a handover: each expert takes over a robot running at "
+             f"{meta['handover_speed']} m/s at the last 0.4 s decision before the tile (within "
+             f"{meta['handover_reach_m']:.1f} m of it) and crosses it at its own speed; falls "
+             f"before the far edge / tiles ({n} per cell: maps x noise seeds, "
+             f"{len(meta['seeds'])} x {len(meta['noise_seeds'])}) and the mean time from edge "
+             "to edge (s). "
+             f"Observation noise {meta['noise_level']:g} x training noise"
+             + difficulty_text(meta["difficulty"]) + ". Physics: "
+             + physics_text(meta["engine"]) + ".", "",
+             *md_head("Tile class", *(f"{s} m/s expert" for s in table))]
+    for name in classes:
+        cells = []
+        for s in table:
+            c = table[s][name]
+            time_s = "-" if c["mean_cross_s"] is None else f"{c['mean_cross_s']:.1f} s"
+            cells.append(f"{c['falls']} / {c['tiles']}, {time_s}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    t = verdict["target"]
+    lines += ["", f"On the 0.5 and 1.5 m/s rows' obstacles and stepping stones the row's own "
+              f"expert falls on {verdict['own_falls']:.0%} of the tiles (target <= "
+              f"{t['own_falls']:.0%}), the 3.5 m/s expert on {verdict['fast_falls']:.0%} (target "
+              f">= {t['fast_ratio']:g} x the own expert's): "
+              + ("met." if verdict["met"] else "not met."), "",
+              f"Rule bound (Table 4's routes, the rules of scripts/rule_commands.py, which see "
+              f"the tile classes): the furthest terrain rule, '{bound['best']}', walks "
+              f"{bound['rules'][bound['best']]['mean_m']:.1f} m, the furthest fixed command, "
+              f"'{bound['best_fixed']}', {bound['rules'][bound['best_fixed']]['mean_m']:.1f} m: "
+              f"{bound['lead_m']:+.2f} +- {bound['se_m']:.2f} m over {bound['pairs']} (map, noise "
+              f"seed) pairs, {bound['verdict']}."
+              + ("" if bound["verdict"] == "ahead" else " Where no rule is ahead, no selector "
+                 "will be: the experts or the ground must change first.")]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------
 # Main
 # ----------------------------------------------------------------------------------------------
 
@@ -705,20 +875,29 @@ def evaluate(args: Args) -> dict:
     pol = load_policies(methods, args.expert_dir, args.selector_four, args.selector_single,
                         args.selector_dir, args.variants)
     print("Table 4: ", end="")
-    run, = run_methods(pol, methods, (args.noise_seed,), args.difficulty, args.seeds,
-                       args.episodes, args.noise_level, args.engine, args.workers, args.chunks)
-    results, plan, trace, fell = run["results"], run["plan"], run["trace"], run["walk"].fell
-    meta = run_meta(pol, methods, run["physics"], run["threads"], t0, args.seeds, args.episodes,
-                    args.noise_level, command_line(args))
-    meta.update(noise_seed=args.noise_seed, difficulty=list(args.difficulty))
+    per_seed, dist, first = [], [], None
+    for run in run_methods(pol, methods, args.noise_seeds, args.difficulty, args.seeds,
+                           args.episodes, args.noise_level, args.engine, args.workers,
+                           args.chunks):
+        per_seed.append(run["results"])
+        dist.append(run["dist"])  # [maps, R]
+        first = first or run  # Figure 5 shows the first seed's routes
+    results = merge_seeds(per_seed, args.noise_seeds)
+    plan, trace, fell = first["plan"], first["trace"], first["walk"].fell
+    dist = np.stack(dist)  # [seeds, maps, R]
+    for m, lead in paired_leads(plan, dist, results).items():
+        results[m]["lead"] = lead
+    meta = run_meta(pol, methods, first["physics"], first["threads"], t0, args.seeds,
+                    args.episodes, args.noise_level, command_line(args))
+    meta.update(noise_seeds=list(args.noise_seeds), difficulty=list(args.difficulty))
     out.mkdir(parents=True, exist_ok=True)
     text = write_table(results, out, meta)
     print()
     print(text)
     if args.figures:
-        plot_table(results, out / "table4.png", run["physics"])
-        caption = figure5(plan, trace, fell, run["terrains"], args.seeds, run["cfg"].ctrl_dt,
-                          out / "figure5.png")
+        plot_table(results, out / "table4.png", first["physics"])
+        caption = figure5(plan, trace, fell, first["terrains"], args.seeds,
+                          first["cfg"].ctrl_dt, out / "figure5.png")
         print(f"figure 5: {caption}")
     if args.figures and args.figure4:
         figure4(args, out / "figure4.png")
@@ -739,8 +918,12 @@ def out_dir(args: Args) -> Path:
 def check_args(args: Args) -> None:
     """The checks across flags (EnvError): at least one map and method, the variants' names,
     --chunks and --difficulty."""
-    if not args.seeds or not (args.methods or args.variants):
-        raise EnvError("--seeds and --methods (or --variants) each need at least one value")
+    if not args.seeds or not args.noise_seeds or not (args.methods or args.variants):
+        raise EnvError("--seeds, --noise-seeds and --methods (or --variants) each need at least "
+                       "one value")
+    if len(set(args.noise_seeds)) < len(args.noise_seeds):
+        raise EnvError(f"--noise-seeds {' '.join(map(str, args.noise_seeds))}: a seed repeats "
+                       "(its episodes would count twice)")
     check_variants(args.variants)
     check_chunks(args.chunks)
     check_difficulty(args.difficulty)
@@ -754,7 +937,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
 
 def main(args: Args) -> None:
     try:
-        if args.expert:
+        if args.crossing:
+            crossing_report(args, out_dir(args))
+        elif args.expert:
             if not Path(args.expert).is_file():
                 raise CheckpointError(f"missing expert {args.expert}")
             print_expert_report(expert_report(args.expert, args.expert_episodes, args.engine,

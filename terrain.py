@@ -167,10 +167,13 @@ def tier_index(speed: float) -> int:
 class TerrainConfig:
     """Which map to build. Sizes in metres."""
 
-    layout: Literal["train", "eval", "flat"] = "eval"
+    layout: Literal["train", "eval", "flat", "crossing"] = "eval"
     """train: one tier's Table 2 row on a difficulty curriculum (rows of tiles along x get harder);
     eval: the paper's 7x7 mixed grid, each tile's parameters drawn from a random tier's row;
-    flat: the eval grid's size, all flat (speed tracking)."""
+    flat: the eval grid's size, all flat (speed tracking); crossing: one tile of each tile class
+    (the paper's four types x the four Table 2 rows, `crossing_class`) in a column of its own,
+    between a flat tile before it and one after it along x, at eval's difficulties
+    (evaluate.py --crossing)."""
     tier: float = 2.5
     """Speed tier whose Table 2 row builds the train layout (m/s); unused by eval and flat."""
     seed: int = 0
@@ -218,6 +221,8 @@ class TerrainConfig:
         """Number of tiles along (x, y)."""
         if self.layout == "train":
             return (self.train_levels, self.train_columns)
+        if self.layout == "crossing":
+            return (3, len(PAPER_TYPES) * len(TIERS))
         return tuple(self.eval_tiles)
 
 
@@ -331,6 +336,12 @@ def proportion_counts(n: int, proportions=PAPER_PROPORTIONS) -> np.ndarray:
     return counts
 
 
+def crossing_class(column: int) -> tuple[int, int]:
+    """(type, tier index) of the crossing layout's middle tile in `column`: the rows of Table 2
+    from the hardest (0.5 m/s), each with the paper's four types in turn."""
+    return PAPER_TYPES[column % len(PAPER_TYPES)], column // len(PAPER_TYPES)
+
+
 def _tile_plan(cfg: TerrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Type, tier index and difficulty of every tile."""
     tx, ty = cfg.tiles
@@ -344,6 +355,13 @@ def _tile_plan(cfg: TerrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         lo, hi = cfg.eval_difficulty
         # a stream of its own, so that the difficulty range leaves types and tiers unchanged
         difficulty = np.random.default_rng([cfg.seed, 2]).uniform(lo, hi, size=(tx, ty))
+        return kinds, tiers, difficulty
+    if cfg.layout == "crossing":  # column j: tile class j between two flat tiles
+        kinds, tiers = np.full((tx, ty), FLAT), np.full((tx, ty), TIERS.index(3.5))
+        kinds[1], tiers[1] = zip(*(crossing_class(j) for j in range(ty)))
+        difficulty = np.zeros((tx, ty))
+        lo, hi = cfg.eval_difficulty
+        difficulty[1] = np.random.default_rng([cfg.seed, 2]).uniform(lo, hi, size=ty)
         return kinds, tiers, difficulty
     # train: every tile uses the tier's row; difficulty grows along x, types repeat along y
     kinds = np.repeat(PAPER_TYPES, proportion_counts(ty))[None, :].repeat(tx, axis=0)

@@ -205,10 +205,11 @@ class Walk:
 
 def make_rollout(env: go1_env.Go1Env, plan: Plan, chunk_ticks: int,
                  command_rule: Optional[Callable] = None,
-                 engine: Optional[MujocoEngine] = None):
-    """(start, chunk): start(params, noise_seed) -> Walk places the robots, their observation
-    noise drawn from noise_seed; chunk(params, experts, sels, walk) -> (walk, trace) runs
-    `chunk_ticks` ticks of plan.tick policy steps. Both compile once and serve every map set of
+                 engine: Optional[MujocoEngine] = None, start_speed: float = 0.0):
+    """(start, chunk): start(params, noise_seed) -> Walk places the robots (at the centre of
+    their route's tile of the first column facing +x, the trunk moving at start_speed m/s),
+    their observation noise drawn from noise_seed; chunk(params, experts, sels, walk) -> (walk,
+    trace) runs `chunk_ticks` ticks of plan.tick policy steps. Both compile once and serve every map set of
     the env's shapes and every noise seed.
 
     sels: {name: SelectorNet} of each of plan.selectors. command_rule(params, state) -> [maps, R]
@@ -228,7 +229,7 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, chunk_ticks: int,
 
     def init(params, noise_seed):
         def one(p, route, key):
-            return env.reset_to(p, key, jnp.array([0, route]), 0.0, 0.0)
+            return env.reset_to(p, key, jnp.array([0, route]), 0.0, 0.0, v0=start_speed)
         # the only randomness is the observation noise: robot (map, route) gets the same key under
         # every method, so that the methods meet the same noise as long as their states agree
         base = jax.random.PRNGKey(noise_seed)
@@ -322,13 +323,15 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, chunk_ticks: int,
 
 def run_rollout(env, plan: Plan, params, experts: Experts, sels: dict, chunks: int,
                 noise_seeds: Sequence[int] = (0,), command_rule: Optional[Callable] = None,
-                engine: Optional[MujocoEngine] = None) -> Iterator[tuple[Walk, dict]]:
+                engine: Optional[MujocoEngine] = None,
+                start_speed: float = 0.0) -> Iterator[tuple[Walk, dict]]:
     """All routes of `plan` for one episode per noise seed, in MJX or (engine) plain MuJoCo,
     compiled once for all seeds; each episode in `chunks` calls with progress between them.
-    sels: {name: SelectorNet} of plan.selectors. Yields, seed after seed, the final Walk and the
-    trace [T, maps, R, ...] on the host, with the spawn points' x as trace["start_x"] [maps, R]."""
+    sels: {name: SelectorNet} of plan.selectors; command_rule, start_speed: as make_rollout's.
+    Yields, seed after seed, the final Walk and the trace [T, maps, R, ...] on the host, with the
+    spawn points' x as trace["start_x"] [maps, R]."""
     ticks = env.cfg.max_steps // plan.tick
-    start, chunk = make_rollout(env, plan, ticks // chunks, command_rule, engine)
+    start, chunk = make_rollout(env, plan, ticks // chunks, command_rule, engine, start_speed)
     for i, noise_seed in enumerate(noise_seeds):
         walk = start(params, noise_seed)
         start_x = np.asarray(walk.state.data.qpos[..., 0])
@@ -607,12 +610,52 @@ def summarise(plan: Plan, dist, fell, by_type, command, alive, falls: dict, ente
     return out
 
 
+def merge_seeds(per_seed: list[dict], noise_seeds: Sequence[int]) -> dict:
+    """One `summarise` result per method from those of several noise seeds (per_seed[i] of
+    noise_seeds[i], the same maps and routes): distances averaged (per map over the seeds, so
+    that std_over_maps_m is the maps' spread), falls and tiles counted over every episode, each
+    fall listed with its noise seed, and the seeds' own means in per_seed_m."""
+    out = {}
+    for m, first in per_seed[0].items():
+        rs = [runs[m] for runs in per_seed]
+        per_map = np.mean([r["per_map_m"] for r in rs], axis=0)
+        tiles = {k: {"falls": sum(r["falls_by_tile"].get(k, {}).get("falls", 0) for r in rs),
+                     "entered": sum(r["falls_by_tile"].get(k, {}).get("entered", 0) for r in rs)}
+                 for k in sorted({k for r in rs for k in r["falls_by_tile"]})}
+        out[m] = {
+            **first, "mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
+            # each seed's routes have the same mean, so the pooled spread is this root mean square
+            "std_over_routes_m": float(np.sqrt(np.mean([r["std_over_routes_m"] ** 2 for r in rs])
+                                               + np.var([r["mean_m"] for r in rs]))),
+            "routes": sum(r["routes"] for r in rs), "falls": sum(r["falls"] for r in rs),
+            "per_map_m": per_map.tolist(), "per_seed_m": [r["mean_m"] for r in rs],
+            "per_type": {t: {"distance_per_route": float(np.mean(
+                [r["per_type"][t]["distance_per_route"] for r in rs])),
+                "falls": sum(r["per_type"][t]["falls"] for r in rs)} for t in first["per_type"]},
+            "falls_by_tile": tiles,
+            "fall_list": [{"noise_seed": int(s), **f} for s, r in zip(noise_seeds, rs)
+                          for f in r["fall_list"]],
+            "mean_command_mps": float(np.mean([r["mean_command_mps"] for r in rs])),
+            "command_share": {t: float(np.mean([r["command_share"][t] for r in rs]))
+                              for t in first["command_share"]},
+        }
+    return out
+
+
 def paired_lead(dist, base) -> tuple[float, float, int]:
     """Mean and standard error of the lead of `dist` over `base`, [seeds, maps, routes] each,
     over (map, seed) pairs (each pair's mean over its routes), and the number of pairs."""
     d = (np.asarray(dist) - np.asarray(base)).mean(axis=-1).ravel()
     se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
     return float(d.mean()), se, int(d.size)
+
+
+def paired_verdict(lead: float, se: float) -> str:
+    """'ahead' where the lead's mean minus two standard errors is above 0, 'behind' where its
+    mean plus two is below 0, else 'no order' (within two standard errors of 0, or one pair)."""
+    if not np.isfinite(se):
+        return "no order"
+    return "ahead" if lead - 2 * se > 0 else "behind" if lead + 2 * se < 0 else "no order"
 
 
 def command_by_type(plan: Plan, methods, terrains, xy, command, alive) -> dict:
@@ -787,6 +830,105 @@ def run_meta(pol: Policies, methods, physics: dict, threads, t0: float, seeds: S
     if threads is not None:  # the wall time's threads
         meta["threads"] = threads
     return meta
+
+
+# ----------------------------------------------------------------------------------------------
+# Terrain-type speed rules: what slowing down on some terrain could gain with these experts
+# ----------------------------------------------------------------------------------------------
+
+RULE_HARD = "stepping, 0.5 m/s row"
+"""A rule column of its own: stepping stones built from the 0.5 m/s row (the smallest stones and
+the widest, deepest gaps), where Table 4's breakdown finds most falls."""
+RULE_COLUMNS = list(TERRAIN_TYPES) + [RULE_HARD]
+_FAST = {name: 3 for name in RULE_COLUMNS}  # tier index 3 = 3.5 m/s everywhere
+RULE_METHOD5 = "the 2.5 m/s expert commanded 3.5 m/s everywhere (method 5's expert, no selector)"
+RULES = {
+    "3.5 m/s everywhere (method 4's commands)": _FAST,
+    RULE_METHOD5: _FAST,
+    "2.5 m/s on stepping stones": {**_FAST, "stepping": 2, RULE_HARD: 2},
+    "1.5 m/s on stepping stones": {**_FAST, "stepping": 1, RULE_HARD: 1},
+    "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)":
+        {**_FAST, "stepping": 0, RULE_HARD: 0},
+    "1.5 m/s on the 0.5 m/s row's stepping stones only": {**_FAST, RULE_HARD: 1},
+    "0.5 m/s on the 0.5 m/s row's stepping stones only": {**_FAST, RULE_HARD: 0},
+    "2.5 m/s on stepping stones and pyramids":
+        {**_FAST, "stepping": 2, RULE_HARD: 2, "concave": 2, "convex": 2},
+    "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in RULE_COLUMNS},
+}
+"""Speed rules: the tier index (into TIERS) of each rule column. Every 0.4 s a robot looks up the
+column under it and `ahead` metres in front and takes the slower tier of the two; the tier's
+expert drives it, as in method 6, except in RULE_ONE_EXPERT's rules. The rules see the map's tile
+classes, which a selector does not: they bound what slowing down on a terrain could gain."""
+RULE_ONE_EXPERT = {RULE_METHOD5: TIERS.index(METHOD5_EXPERT)}
+"""Rules whose robots keep one expert whatever the command, as method 5 does."""
+
+
+def uniform_rule(name: str) -> bool:
+    """A rule of one tier everywhere, with that tier's expert: a fixed command."""
+    return name not in RULE_ONE_EXPERT and len(set(RULES[name].values())) == 1
+
+
+def rule_columns(env, terrains):
+    """column_under(params, xy [maps, R, 2]) -> [maps, R]: the rule column (RULE_COLUMNS) of the
+    tile under each point of map k = terrains[k]: its type, or RULE_HARD for stepping stones of
+    the 0.5 m/s row; the border counts as flat. It is Go1Env.tile_type_under on a copy of the
+    params whose tile types are these columns."""
+    kinds = np.stack([t.tile_types for t in terrains])  # [maps, tx, ty]
+    rows = np.stack([t.tile_tiers for t in terrains])
+    hard = (kinds == terrain_lib.STEPPING) & (rows == TIERS.index(0.5))
+    columns = jnp.asarray(np.where(hard, RULE_COLUMNS.index(RULE_HARD), kinds))
+    type_under = over_maps(env.tile_type_under, (None, 0))
+    return lambda params, xy: type_under(params.replace(tile_types=columns), xy)
+
+
+def run_rules(experts: Experts, seeds: Sequence[int], episodes: int, noise_seeds: Sequence[int],
+              ahead: float = 0.5, noise_level: float = 1.0, difficulty=(0.0, 1.0),
+              engine: str = "mjx", workers: Optional[int] = None,
+              chunks: int = 5) -> Iterator[dict]:
+    """Each of RULES drives the four experts over Table 4's routes (`episodes` per map of
+    `seeds`), one episode per noise seed, with Table 4's maps, noise, rollout and distance;
+    yields per seed {rule: {"dist" [maps, routes], "falls"}}."""
+    cfg = eval_env_config(noise_level, difficulty)
+    env, params, terrains = stacked_maps(cfg, seeds)
+    rule = np.repeat(np.arange(len(RULES)), episodes)  # one robot per (rule, route)
+    plan = Plan(method=rule, route=np.tile(np.arange(episodes), len(RULES)),
+                fixed=np.full(rule.size, -1), selector=np.full(rule.size, -1),
+                expert=np.array([RULE_ONE_EXPERT.get(name, -1) for name in RULES])[rule],
+                every=np.ones_like(rule))
+    table = jnp.asarray([[r[name] for name in RULE_COLUMNS] for r in RULES.values()])
+    column_under = rule_columns(env, terrains)
+
+    def command_rule(params, state):
+        xy = state.data.qpos[..., :2]
+        here = column_under(params, xy)
+        there = column_under(params, xy + jnp.array([ahead, 0.0]))
+        return jnp.minimum(table[rule, here], table[rule, there])  # the slower tier of the two
+
+    sim = MujocoEngine(env, terrains, plan.route.size, workers) if engine == "mujoco" else None
+    print(f"{len(RULES)} rules x {len(seeds)} maps x {episodes} routes, noise seeds "
+          f"{', '.join(map(str, noise_seeds))}{difficulty_text(difficulty)}, "
+          f"{jax.devices()[0].platform}; {physics_text(engine_info(engine, env.mj_model))}",
+          flush=True)
+    for walk, trace in run_rollout(env, plan, params, experts, {}, chunks, noise_seeds,
+                                   command_rule, sim):
+        dist = route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
+        yield {name: {"dist": dist[:, rule == i], "falls": int(walk.fell[:, rule == i].sum())}
+               for i, name in enumerate(RULES)}
+
+
+def rule_bound(runs: list[dict]) -> dict:
+    """The furthest rule whose tier changes with the terrain against the furthest fixed command
+    (`uniform_rule`), paired over (map, noise seed): {"rules": {rule: {"mean_m", "falls"}},
+    "best", "best_fixed", "lead_m", "se_m", "pairs", "verdict"}. runs: run_rules' seeds."""
+    dist = {name: np.stack([r[name]["dist"] for r in runs]) for name in RULES}
+    rules = {name: {"mean_m": float(d.mean()), "falls": sum(r[name]["falls"] for r in runs)}
+             for name, d in dist.items()}
+    fixed = max((n for n in RULES if uniform_rule(n)), key=lambda n: rules[n]["mean_m"])
+    best = max((n for n in RULES if len(set(RULES[n].values())) > 1),
+               key=lambda n: rules[n]["mean_m"])
+    lead, se, pairs = paired_lead(dist[best], dist[fixed])
+    return {"rules": rules, "best": best, "best_fixed": fixed, "lead_m": lead, "se_m": se,
+            "pairs": pairs, "verdict": paired_verdict(lead, se)}
 
 
 # ----------------------------------------------------------------------------------------------

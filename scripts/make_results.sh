@@ -6,23 +6,25 @@
 #   full      python evaluate.py --difficulty 1 1 --out results/full_difficulty --no-figure4
 #   mujoco    python evaluate.py --engine mujoco --track-speed              -> results/mujoco/
 #   ablation  python scripts/ablation.py                                    -> results/ablation/
+#   crossing  python evaluate.py --crossing                                 -> results/crossing.md
+#   crossing_mujoco  python evaluate.py --crossing --engine mujoco          -> results/mujoco/
 # Every part adds `--variants NAME ...` for the selector variants installed in
 # assets/selectors/<name>/ (the names of dual_layer.policy.SELECTOR_VARIANTS that
 # scripts/train_all.sh trains), so that each variant has its row in every table; at the end
 # scripts/results_page.py rewrites results/README.md from every results file's meta. results/h100/
 # and results/gpu/ are GPU runs this script does not write (their commands: their meta).
-#   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all five, in this order)
+#   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all seven, in this order)
 # --list prints the commands and runs nothing. The parts run one after another; each writes its
 # own files when it ends, so a part that fails leaves the others' files as they are: the script
 # stops there (exit 1, naming the part) and `scripts/make_results.sh PART ...` runs the rest.
 # Each table's json records its command, commit, date, machine and wall time. On a 2-core CPU
-# the five parts take over an hour, most of it the four experts' reports of table4 and mujoco.
+# the seven parts take about two hours, most of it the experts' reports and the crossings.
 # Exit status: 0 done; 1 a part failed; 2 bad input (nothing run).
 # Variables: PYTHON, the interpreter (default python3).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
-ALL="table4 noise0 full mujoco ablation"
+ALL="table4 noise0 full mujoco ablation crossing crossing_mujoco"
 
 list=0; parts=()
 for a in "$@"; do
@@ -45,6 +47,8 @@ command_of() {
     full) echo "evaluate.py --difficulty 1 1 --out results/full_difficulty --no-figure4$with_variants" ;;
     mujoco) echo "evaluate.py --engine mujoco --track-speed$with_variants" ;;
     ablation) echo "scripts/ablation.py$with_variants" ;;
+    crossing) echo "evaluate.py --crossing" ;;
+    crossing_mujoco) echo "evaluate.py --crossing --engine mujoco" ;;
   esac
 }
 

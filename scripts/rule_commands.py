@@ -1,19 +1,20 @@
 """Diagnostic: how far would the four experts walk if the speed command came from a rule that
 knows the terrain type, instead of from the DDQN selector?
 
-Each rule maps a terrain type to a tier; the column HARD ("stepping, 0.5 m/s row") is a
-stepping-stone tile whose parameters came from the 0.5 m/s tier's Table 2 row (the smallest stones
-and widest, deepest gaps), where evaluate.py's breakdown finds most of the falls; a rule that names
-no tier for it uses its stepping-stone tier there. Every 0.4 s (the selector's decision interval)
-a robot looks up the tile type under it and `--ahead` metres in front of it and takes the slower of
-the two tiers; the matching expert drives it, as in method 6 (one rule keeps the 2.5 m/s expert at
-every command instead, as method 5 does). The rules see the map's tile types, which the selector
-does not, so they bound what a selector that slows down on certain terrain types could gain with
-these experts. Same maps, routes, noise, rollout and distance measure as `evaluate.py`
-(`dual_layer.routes.make_rollout` with its `command_rule` hook).
+Each rule (dual_layer.routes.RULES) maps a terrain type to a tier; the column "stepping, 0.5 m/s
+row" is a stepping-stone tile whose parameters came from the 0.5 m/s tier's Table 2 row (the
+smallest stones and widest, deepest gaps), where evaluate.py's breakdown finds most of the falls.
+Every 0.4 s (the selector's decision interval) a robot looks up the tile type under it and
+`--ahead` metres in front of it and takes the slower of the two tiers; the matching expert drives
+it, as in method 6 (one rule keeps the 2.5 m/s expert at every command instead, as method 5
+does). The rules see the map's tile types, which the selector does not, so they bound what a
+selector that slows down on certain terrain types could gain with these experts. Same maps,
+routes, noise, rollout and distance measure as `evaluate.py` (`dual_layer.routes.run_rules`);
+each rule's lead over the fixed 3.5 m/s command is paired over (map, noise seed).
+`python evaluate.py --crossing` prints the best rule's line beside its crossing table.
 
     python scripts/rule_commands.py                 # the 10 evaluation maps, 7 routes each
-    python scripts/rule_commands.py --seeds 1000 --routes 1
+    python scripts/rule_commands.py --seeds 1000 --routes 1 --noise-seeds 0
     python scripts/rule_commands.py --difficulty 1 1 --ahead 1.5   # every tile at full height
 """
 
@@ -27,37 +28,17 @@ from typing import ClassVar, Optional, Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import terrain as terrain_lib  # noqa: E402
 from dual_layer import routes  # noqa: E402
 from dual_layer import run as run_lib  # noqa: E402
 from dual_layer.policy import load_experts  # noqa: E402
+from dual_layer.routes import RULES  # noqa: E402
 from go1_env import EnvError  # noqa: E402
-from terrain import TERRAIN_TYPES, TIERS  # noqa: E402
+from terrain import TIERS  # noqa: E402
 
-HARD = "stepping, 0.5 m/s row"
-TYPES = list(TERRAIN_TYPES) + [HARD]
-FAST = {name: 3 for name in TYPES}  # tier index 3 = 3.5 m/s everywhere
-METHOD5_EXPERT = "the 2.5 m/s expert commanded 3.5 m/s everywhere (method 5's expert, no selector)"
-RULES = {
-    "3.5 m/s everywhere (method 4's commands)": FAST,
-    METHOD5_EXPERT: FAST,
-    "2.5 m/s on stepping stones": {**FAST, "stepping": 2, HARD: 2},
-    "1.5 m/s on stepping stones": {**FAST, "stepping": 1, HARD: 1},
-    "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)":
-        {**FAST, "stepping": 0, HARD: 0},
-    "1.5 m/s on the 0.5 m/s row's stepping stones only": {**FAST, HARD: 1},
-    "0.5 m/s on the 0.5 m/s row's stepping stones only": {**FAST, HARD: 0},
-    "2.5 m/s on stepping stones and pyramids":
-        {**FAST, "stepping": 2, HARD: 2, "concave": 2, "convex": 2},
-    "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in TYPES},
-}
-# rules whose robots keep one expert whatever the command, as method 5 does; the others run the
-# command's expert, as method 6 does
-ONE_EXPERT = {METHOD5_EXPERT: TIERS.index(routes.METHOD5_EXPERT)}
+FAST = next(iter(RULES))  # 3.5 m/s everywhere: method 4's commands and experts
 
 
 @dataclass(frozen=True)
@@ -68,6 +49,8 @@ class Args:
     """Evaluation map seeds (7x7 mixed layout); 1000 and up, the seeds no training run uses."""
     routes: int = 7
     """Routes per map (tiles of the grid's first column)."""
+    noise_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    """Seeds of the observation noise, one episode of every route per seed, as evaluate.py's."""
     ahead: float = 0.5
     """How far ahead of the robot (m) the rule also looks at the tile type."""
     noise_level: float = 1.0
@@ -79,68 +62,37 @@ class Args:
     """Folder with <speed>/policy.msgpack for the four experts."""
 
     RANGES: ClassVar[dict] = dict(seeds=(min(terrain_lib.EVAL_SEEDS), 2**31 - 1), routes=(1, 7),
-                                  ahead=(0.0, 8.0), noise_level=(0.0, 10.0),
-                                  difficulty=(0.0, 1.0))
-
-
-def rule_columns(env, terrains):
-    """column_under(params, xy [maps, R, 2]) -> [maps, R]: the column of a rule table (TYPES) for
-    the tile under each point of map k = terrains[k]: its type, or HARD for stepping stones of the
-    0.5 m/s row; the border counts as flat. It is Go1Env.tile_type_under on a copy of the
-    params whose tile types are these columns."""
-    kinds = np.stack([t.tile_types for t in terrains])  # [maps, tx, ty]
-    rows = np.stack([t.tile_tiers for t in terrains])
-    columns = jnp.asarray(np.where((kinds == terrain_lib.STEPPING) & (rows == TIERS.index(0.5)),
-                                   TYPES.index(HARD), kinds))
-    type_under = routes.over_maps(env.tile_type_under, (None, 0))
-    return lambda params, xy: type_under(params.replace(tile_types=columns), xy)
+                                  noise_seeds=(0, 2**31 - 1), ahead=(0.0, 8.0),
+                                  noise_level=(0.0, 10.0), difficulty=(0.0, 1.0))
 
 
 def run(args: Args) -> dict:
+    """Every rule's distance (mean over maps, routes and noise seeds), falls and lead over the
+    fixed 3.5 m/s command (paired over (map, noise seed)); prints the table and returns it."""
     experts, _ = load_experts(args.expert_dir, TIERS)
-    cfg = routes.eval_env_config(args.noise_level, args.difficulty)
-    env, params, terrains = routes.stacked_maps(cfg, args.seeds)
-    # one robot per (rule, route); no fixed command and no selector: the rule's tier sets the
-    # command and so the expert, as in method 6, except for the ONE_EXPERT rules
-    rule = np.repeat(np.arange(len(RULES)), args.routes)
-    expert = np.array([ONE_EXPERT.get(name, -1) for name in RULES])[rule]
-    plan = routes.Plan(method=rule, route=np.tile(np.arange(args.routes), len(RULES)),
-                       fixed=np.full(rule.size, -1), selector=np.full(rule.size, -1),
-                       expert=expert, every=np.ones_like(rule))
-    table = jnp.asarray([[r[name] for name in TYPES] for r in RULES.values()])  # [rules, types]
-    column_under = rule_columns(env, terrains)
-
-    def command_rule(params, state):
-        xy = state.data.qpos[..., :2]
-        here = column_under(params, xy)
-        ahead = column_under(params, xy + jnp.array([args.ahead, 0.0]))
-        return jnp.minimum(table[rule, here], table[rule, ahead])  # the slower tier of the two
-
-    print(f"{len(RULES)} rules x {len(args.seeds)} maps x {args.routes} routes"
-          f"{routes.difficulty_text(args.difficulty)}, {jax.devices()[0].platform}", flush=True)
     t = time.time()
-    (walk, trace), = routes.run_rollout(env, plan, params, experts, {}, chunks=5,
-                                        command_rule=command_rule)
-    fell = walk.fell
-    # [maps, robots]
-    dist = routes.route_distance(trace["start_x"], trace["qpos"][..., 0], trace["alive"])
+    runs = list(routes.run_rules(experts, args.seeds, args.routes, args.noise_seeds, args.ahead,
+                                 args.noise_level, args.difficulty))
+    fast = np.stack([r[FAST]["dist"] for r in runs])
     out = {}
-    for i, name in enumerate(RULES):
-        per_map = dist[:, rule == i].mean(axis=1)
-        out[name] = {"mean_m": float(per_map.mean()), "std_over_maps_m": float(per_map.std()),
-                     "falls": int(fell[:, rule == i].sum()),
-                     "routes": int((rule == i).sum() * len(args.seeds))}
+    for name in RULES:
+        d = np.stack([r[name]["dist"] for r in runs])  # [seeds, maps, routes]
+        lead, se, pairs = routes.paired_lead(d, fast)
+        out[name] = {"mean_m": float(d.mean()), "std_over_maps_m": float(d.mean((0, 2)).std()),
+                     "falls": sum(r[name]["falls"] for r in runs), "routes": int(d.size),
+                     "lead_m": lead, "lead_se_m": se, "pairs": pairs}
     print(f"done in {time.time() - t:.0f} s\n")
-    print(f"| rule (looks {args.ahead} m ahead) | distance (m) | falls |\n|---|---|---|")
+    print(f"| rule (looks {args.ahead} m ahead) | distance (m) | lead over {FAST} (m, paired "
+          f"over {pairs} (map, noise seed) pairs) | falls |\n|---|---|---|---|")
     for name, r in out.items():
         print(f"| {name} | {r['mean_m']:.1f} +- {r['std_over_maps_m']:.1f} | "
-              f"{r['falls']} / {r['routes']} |")
+              f"{r['lead_m']:+.2f} +- {r['lead_se_m']:.2f} | {r['falls']} / {r['routes']} |")
     return out
 
 
 def check_args(args: Args) -> None:
-    if not args.seeds:
-        raise EnvError("--seeds needs at least one value")
+    if not args.seeds or not args.noise_seeds:
+        raise EnvError("--seeds and --noise-seeds each need at least one value")
     routes.check_difficulty(args.difficulty)
 
 

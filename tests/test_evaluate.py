@@ -226,6 +226,8 @@ def test_running_mean_of_a_curve(tmp_path):
     (["--difficulty", "1", "0.5"], "--difficulty"),
     (["--chunks", "4"], "--chunks 4 must divide the 25 decisions"),
     (["--episodes", "8"], "--episodes"),
+    (["--noise-seeds", "-1"], "--noise-seeds"),
+    (["--noise-seeds", "2", "2"], "--noise-seeds 2 2: a seed repeats"),
     (["--ablation"], "ablation"),  # scripts/ablation.py's now
 ])
 def test_bad_flags_are_refused_in_one_line(argv, names, capsys):
@@ -342,7 +344,8 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
            "--expert-dir", str(root / "experts"),
            "--selector-four", str(root / "selectors/four/selector.msgpack"),
            "--selector-single", str(root / "selectors/single/selector.msgpack"),
-           "--selector-dir", str(root / "selectors"), "--variants", "fastlook"]
+           "--selector-dir", str(root / "selectors"), "--variants", "fastlook",
+           "--noise-seeds", "0", "1"]
     run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "simulated 10.0 s of 10 s" in run.stdout
@@ -356,6 +359,19 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
                for line in table.splitlines())
     assert "7 'fastlook': `python ddqn_speed.py --look-ahead-m 0.3 --decision-steps 10`" in table
     data = json.loads((out / "table4.json").read_text())
+    # the selectors' leads: over the furthest fixed command (1 or 4), and 6 over 5, over the
+    # 2 maps x 2 noise seeds; each the paired mean of the two methods' distances
+    furthest = max(("1", "4"), key=lambda m: data["methods"][m]["mean_m"])
+    for m in ("5", "6", "7"):
+        leads = data["methods"][m]["lead"]
+        assert [d["over"] for d in leads] == [int(furthest)] + ([5] if m == "6" else [])
+        for d in leads:
+            assert d["pairs"] == 4 and d["verdict"] in ("ahead", "behind", "no order")
+            assert d["mean_m"] == pytest.approx(
+                data["methods"][m]["mean_m"] - data["methods"][str(d["over"])]["mean_m"],
+                abs=1e-4)
+            assert f"method {m} - method {d['over']}" in table
+    assert "Paired over the 4 (map, noise seed) pairs" in table
     breakdown = (out / "breakdown.md").read_text()
     for name, text in (("table4.md", table), ("breakdown.md", breakdown)):
         tables = [block.splitlines() for block in text.split("\n\n") if block.startswith("|")]
@@ -373,7 +389,7 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
             assert sum(c["falls"] for c in by_tile) <= data["methods"][m]["falls"]
             assert all(0 <= c["falls"] <= c["entered"] for c in by_tile)
     meta = data["meta"]
-    assert meta["seeds"] == [1000, 1001]
+    assert meta["seeds"] == [1000, 1001] and meta["noise_seeds"] == [0, 1]
     assert meta["engine"]["engine"] == "mjx"
     assert (meta["engine"]["solver_iterations"], meta["engine"]["ls_iterations"]) == (1, 5)
     assert "Physics: MuJoCo MJX" in table.splitlines()[0] and "1 solver iteration," in table
@@ -386,9 +402,10 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
         root / "experts" / "0.5" / "policy.msgpack")
     assert "trained over other expert files" not in run.stdout + table
     for m in ("1", "4", "5", "6", "7"):
-        r = data["methods"][m]
-        assert r["routes"] == 2 and len(r["per_map_m"]) == 2
-        assert np.isfinite(r["mean_m"]) and 0 <= r["falls"] <= 2
+        r = data["methods"][m]  # 2 maps x 1 route x 2 noise seeds
+        assert r["routes"] == 4 and len(r["per_map_m"]) == 2 and len(r["per_seed_m"]) == 2
+        assert r["mean_m"] == pytest.approx(np.mean(r["per_seed_m"]), abs=1e-5)
+        assert np.isfinite(r["mean_m"]) and 0 <= r["falls"] <= 4
         # an untrained expert cannot walk 10 s at more than the fastest tier's speed
         assert -5.0 < r["mean_m"] < 35.0
         shares = r["command_share"]
@@ -410,6 +427,33 @@ def test_paired_lead_is_over_map_seed_pairs():
     mean, se, pairs = routes.paired_lead(dist, base)
     assert pairs == 6 and mean == pytest.approx(2.5)
     assert se == pytest.approx(np.std(np.arange(6), ddof=1) / np.sqrt(6))
+
+
+def test_merge_seeds_averages_distances_and_counts_every_episode():
+    def one(per_map, falls, tile, fall_list, share):
+        return {6: {"method": 6, "mean_m": float(np.mean(per_map)), "per_map_m": per_map,
+                    "std_over_maps_m": float(np.std(per_map)), "std_over_routes_m": 1.0,
+                    "routes": 4, "falls": falls, "description": "d", "paper_m": 25.5,
+                    "per_type": {"flat": {"distance_per_route": 2.0 * falls, "falls": falls}},
+                    "falls_by_tile": tile, "fall_list": fall_list, "mean_command_mps": share,
+                    "command_share": {"3.5": share / 3.5}}}
+    a = one([10.0, 20.0], 1, {"x": {"falls": 1, "entered": 2}}, [{"route": 0}], 3.5)
+    b = one([12.0, 24.0], 2, {"y": {"falls": 2, "entered": 3}}, [{"route": 1}] * 2, 1.75)
+    r = routes.merge_seeds([a, b], noise_seeds=(3, 7))[6]
+    assert r["per_map_m"] == [11.0, 22.0] and r["mean_m"] == 16.5 and r["std_over_maps_m"] == 5.5
+    assert r["per_seed_m"] == [15.0, 18.0] and r["routes"] == 8 and r["falls"] == 3
+    # two groups of equal size, spread 1 around their means 15 and 18: sqrt(1 + 1.5 ** 2)
+    assert r["std_over_routes_m"] == pytest.approx(np.sqrt(1 + 2.25))
+    assert r["falls_by_tile"] == {"x": {"falls": 1, "entered": 2}, "y": {"falls": 2, "entered": 3}}
+    assert [f["noise_seed"] for f in r["fall_list"]] == [3, 7, 7]
+    assert r["per_type"] == {"flat": {"distance_per_route": 3.0, "falls": 3}}
+    assert r["mean_command_mps"] == 2.625 and r["command_share"] == {"3.5": 0.75}
+
+
+def test_paired_verdict_needs_two_standard_errors():
+    assert routes.paired_verdict(1.0, 0.4) == "ahead" and routes.paired_verdict(-1.0, 0.4) == "behind"
+    assert routes.paired_verdict(1.0, 0.6) == "no order"
+    assert routes.paired_verdict(5.0, float("nan")) == "no order"
 
 
 def test_command_by_type_counts_the_walking_steps_on_each_tile_type():
@@ -492,7 +536,7 @@ def test_end_to_end_in_plain_mujoco(random_checkpoints, tmp_path):
     out = tmp_path / "mujoco"
     cmd = [sys.executable, str(ROOT / "evaluate.py"), "--engine", "mujoco", "--workers", "2",
            "--seeds", "1000", "--methods", "4", "6", "--episodes", "2", "--no-figures",
-           "--out", str(out), "--expert-dir", str(root / "experts"),
+           "--noise-seeds", "0", "--out", str(out), "--expert-dir", str(root / "experts"),
            "--selector-four", str(root / "selectors/four/selector.msgpack")]
     run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
@@ -553,6 +597,54 @@ def write_bent_expert(src, dst):
     payload["params"][last]["bias"] = np.full(12, 8.0, np.float32)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     run_lib.write_blob(dst, payload)
+
+
+# -- the crossing report ---------------------------------------------------------------------
+
+def test_crossing_counts_falls_and_time_per_tile():
+    """Robots 0-3 on an 8 m tile spanning x in [8, 16): 0 crosses from x = 4 at 2 m/s (near edge
+    after step 2, far edge after step 6: 4 steps of 1 s), 1 falls on the tile, 2 falls before it,
+    3 stands still before it to the end."""
+    steps = np.arange(10, dtype=float)[:, None, None]
+    x = np.concatenate([4 + 2 * (steps + 1), np.minimum(4 + 2 * (steps + 1), 10.0),
+                        np.minimum(4 + (steps + 1), 6.0), np.full_like(steps, 5.0)], axis=-1)
+    alive = np.ones((10, 1, 4), bool)
+    alive[3:, 0, 1] = False  # the fall of robot 1 in step 3, at x = 10
+    alive[1:, 0, 2] = False  # robot 2 falls in step 1, at x = 6
+    fell = np.array([[False, True, True, False]])
+    trace = {"qpos": np.stack([x, np.zeros_like(x)], axis=-1), "alive": alive}
+    c = evaluate.crossing_counts(trace, fell, size=8.0, dt=1.0)
+    # [fell before the far edge, crossed, seconds from edge to edge, fell before the near edge]
+    assert c[0].tolist() == [[0, 1, 4.0, 0], [1, 0, 0.0, 0], [1, 0, 0.0, 1], [0, 0, 0.0, 0]]
+
+
+def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, capsys):
+    experts = tmp_path / "experts"
+    shutil.copytree(random_checkpoints / "experts", experts)
+    args = evaluate.parse_args(["--crossing", "--seeds", "1000", "--noise-seeds", "0",
+                                "--episodes", "1", "--expert-dir", str(experts)])
+    found = evaluate.crossing_report(args, tmp_path / "out")
+    data = json.loads((tmp_path / "out" / "crossing.json").read_text())
+    assert data["experts"] == found["experts"] and list(found["experts"]) == [f"{s}" for s in TIERS]
+    for cells in found["experts"].values():
+        assert list(cells) == [routes.tile_class(*T.crossing_class(j)) for j in range(16)]
+        for c in cells.values():  # one map, one noise seed: one tile each
+            assert c["tiles"] == 1 and c["falls"] + c["crossed"] <= 1
+            assert c["falls_before_the_tile"] <= c["falls"]
+            assert (c["mean_cross_s"] is None) == (c["crossed"] == 0)
+    h = found["hazards"]
+    assert 0 <= h["own_falls"] <= 1 and 0 <= h["fast_falls"] <= 1
+    assert h["met"] == (h["own_falls"] <= 0.15 and h["fast_falls"] >= 3 * h["own_falls"])
+    bound = found["rule_bound"]
+    assert routes.uniform_rule(bound["best_fixed"]) and not routes.uniform_rule(bound["best"])
+    assert bound["pairs"] == 1 and bound["verdict"] == "no order"  # one pair: no s.e.
+    assert bound["lead_m"] == pytest.approx(bound["rules"][bound["best"]]["mean_m"]
+                                            - bound["rules"][bound["best_fixed"]]["mean_m"])
+    assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 --episodes 1")
+    assert data["meta"]["handover_speed"] == 3.5 and data["meta"]["engine"]["engine"] == "mjx"
+    table = (tmp_path / "out" / "crossing.md").read_text()
+    assert len([line for line in table.splitlines() if line.startswith("| ")]) == 17
+    assert "Rule bound" in table and ("met." if h["met"] else "not met.") in table
 
 
 # -- the report of one expert ---------------------------------------------------------------
@@ -753,6 +845,7 @@ def _rule_commands():
 
 
 @pytest.mark.parametrize("argv", [["--routes", "8"], ["--seeds", "3"], ["--ahead", "-1"],
+                                  ["--noise-seeds", "-2"],
                                   ["--difficulty", "0", "1.5"], ["--difficulty", "1", "0.5"]])
 def test_rule_commands_refuses_bad_input(argv, capsys):
     with pytest.raises(SystemExit) as e:
@@ -762,17 +855,16 @@ def test_rule_commands_refuses_bad_input(argv, capsys):
 
 
 def test_rule_columns_single_out_the_hardest_stepping_stones():
-    rc = _rule_commands()
     cfg = routes.eval_env_config()
     env, params, terrains = routes.stacked_maps(cfg, (1000, 1001))
     # on each map, the centre of every tile, then a point on the border
     centres = [np.concatenate([t.tile_centers.reshape(-1, 2), [[-3.0, 4.0]]]) for t in terrains]
-    cols = np.asarray(rc.rule_columns(env, terrains)(params, jnp.asarray(np.stack(centres))))
+    cols = np.asarray(routes.rule_columns(env, terrains)(params, jnp.asarray(np.stack(centres))))
     for k, t in enumerate(terrains):
         kinds, rows = t.tile_types.ravel(), t.tile_tiers.ravel()
         hard = (kinds == T.STEPPING) & (rows == TIERS.index(0.5))
         assert hard.any() and ((kinds == T.STEPPING) & ~hard).any()  # both kinds of stones
-        expected = np.where(hard, rc.TYPES.index(rc.HARD), kinds)
+        expected = np.where(hard, routes.RULE_COLUMNS.index(routes.RULE_HARD), kinds)
         assert cols[k, :-1].tolist() == expected.tolist() and cols[k, -1] == T.FLAT
 
 
@@ -783,19 +875,21 @@ def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
     experts = tmp_path / "experts"
     shutil.copytree(random_checkpoints / "experts", experts)
     write_bent_expert(experts / "2.5" / "policy.msgpack", experts / "2.5" / "policy.msgpack")
-    out = rc.run(rc.Args(seeds=(1000,), routes=1, expert_dir=str(experts)))
+    out = rc.run(rc.Args(seeds=(1000,), routes=1, noise_seeds=(0, 1), expert_dir=str(experts)))
     assert list(out) == list(rc.RULES)
-    for r in out.values():
-        assert r["routes"] == 1 and 0 <= r["falls"] <= 1
+    for r in out.values():  # two noise seeds: two episodes of the one route
+        assert r["routes"] == 2 and 0 <= r["falls"] <= 2 and r["pairs"] == 2
         assert -5.0 < r["mean_m"] < 35.0  # no faster than the fastest tier
-    fast, method5, slow = (out[name] for name in (list(rc.RULES)[0], rc.METHOD5_EXPERT,
+    fast, method5, slow = (out[name] for name in (list(rc.RULES)[0], routes.RULE_METHOD5,
                                                   list(rc.RULES)[-1]))
+    assert fast["lead_m"] == 0.0 and slow["lead_m"] == pytest.approx(
+        slow["mean_m"] - fast["mean_m"], abs=1e-4)
     # the rules' tiers pick the experts: 2.5 m/s everywhere runs the bent 2.5 m/s expert, 3.5 m/s
     # everywhere the 3.5 m/s one
-    assert slow["falls"] == 1 and fast["falls"] == 0
+    assert slow["falls"] == 2 and fast["falls"] == 0
     # the method-5 rule has method 4's commands but keeps the 2.5 m/s expert
-    assert rc.RULES[rc.METHOD5_EXPERT] == rc.RULES[list(rc.RULES)[0]]
-    assert method5["falls"] == 1
+    assert rc.RULES[routes.RULE_METHOD5] == rc.RULES[list(rc.RULES)[0]]
+    assert method5["falls"] == 2
 
 
 @pytest.mark.parametrize("given, expected", [

@@ -219,17 +219,19 @@ def test_make_results_lists_commands_evaluate_accepts():
     assert r.returncode == 0 and r.stderr == "", r.stderr
     lines = r.stdout.splitlines()
     assert [line.split(":")[0] for line in lines] == ["table4", "noise0", "full", "mujoco",
-                                                      "ablation"]
+                                                      "ablation", "crossing", "crossing_mujoco"]
     outs = set()
     ablation = load_script("scripts/ablation.py")
     for line in lines:
         script, *flags = line.split(": python ")[1].split()
         module = {"evaluate.py": evaluate, "scripts/ablation.py": ablation}[script]
         args = module.parse_args(flags)
-        # every part gives each installed variant its row
-        assert args.variants == installed_variants(REPO / "assets" / "selectors")
-        outs.add(module.out_dir(args))
-    assert len(outs) == 5  # no two parts write the same files
+        crossing = getattr(args, "crossing", False)  # the experts alone: no selector rows
+        # every other part gives each installed variant its row
+        assert args.variants == (() if crossing else installed_variants(REPO / "assets" /
+                                                                          "selectors"))
+        outs.add((module.out_dir(args), crossing))  # crossing.md beside table4.md
+    assert len(outs) == 7  # no two parts write the same files
     assert make_results("--list", "mujoco").stdout.splitlines() == [lines[3]]
 
 
@@ -237,7 +239,7 @@ def test_make_results_refuses_an_unknown_part():
     r = make_results("table", "mujoco")
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.splitlines() == ["error: unknown part 'table'; the parts are: table4 noise0 "
-                                     "full mujoco ablation (and --list)"]
+                                     "full mujoco ablation crossing crossing_mujoco (and --list)"]
 
 
 def test_make_results_stops_at_a_failing_part(tmp_path):

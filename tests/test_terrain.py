@@ -244,6 +244,20 @@ def test_flat_layout_is_flat(flat_terrain):
     assert flat_terrain.heights.shape == T.make_terrain(T.TerrainConfig(layout="eval")).heights.shape
 
 
+def test_crossing_layout_puts_each_tile_class_between_two_flat_tiles():
+    t = T.make_terrain(T.TerrainConfig(layout="crossing", seed=1000))
+    assert t.tile_types.shape == (3, 16)
+    classes = {(int(t.tile_types[1, j]), int(t.tile_tiers[1, j])) for j in range(16)}
+    assert classes == {(k, r) for k in T.PAPER_TYPES for r in range(len(T.TIERS))}
+    for j in range(16):
+        assert (t.tile_types[1, j], t.tile_tiers[1, j]) == T.crossing_class(j)
+    assert np.all(t.tile_types[[0, 2]] == T.FLAT) and np.all(t.tile_difficulty[[0, 2]] == 0)
+    assert np.all(t.heights[:C + N, :] == 0.0)  # the border and the first tile: flat run-up
+    assert 0 <= t.tile_difficulty[1].min() < t.tile_difficulty[1].max() <= 1
+    full = T.make_terrain(T.TerrainConfig(layout="crossing", seed=1000, eval_difficulty=(1, 1)))
+    assert np.all(full.tile_difficulty[1] == 1) and np.ptp(full.heights) > np.ptp(t.heights)
+
+
 # ----------------------------------------------------------------------------------------------
 # height_at
 # ----------------------------------------------------------------------------------------------
