@@ -379,12 +379,13 @@ def first_at(x: np.ndarray, target: float) -> int:
     return int(hit[0]) if hit.size else len(x) - 1
 
 
-def figure5(plan: Plan, trace: dict, fell, terrains, seeds, dt: float, path: Path) -> str:
-    """Method 6 (A) beside method 4 (B) on the route where they part (contrast_route): frames
-    where the selector slows down, where the fixed command falls and after, then speed and command
-    along the route over its tiles. Returns the caption, which the figure carries too."""
+def figure5(plan: Plan, trace: dict, fell, terrains, seeds, dt: float, path: Path,
+            picked: Optional[tuple[int, int]]) -> str:
+    """Method 6 (A) beside method 4 (B) on the route where they part (picked: contrast_route's
+    map index and route): frames where the selector slows down, where the fixed command falls and
+    after, then speed and command along the route over its tiles. Returns the caption, which the
+    figure carries too."""
     x = trace["qpos"][..., 0] - trace["start_x"]  # [T, maps, R]: distance along the route
-    picked = contrast_route(plan, x, trace["command"], trace["alive"], fell)
     if picked is None:
         return "Figure 5 needs methods 4 and 6"
     k, route = picked
@@ -890,6 +891,12 @@ def evaluate(args: Args) -> dict:
     meta = run_meta(pol, methods, first["physics"], first["threads"], t0, args.seeds,
                     args.episodes, args.noise_level, command_line(args))
     meta.update(noise_seeds=list(args.noise_seeds), difficulty=list(args.difficulty))
+    # Figure 5's route (and play.py's default): the first noise seed's, by contrast_route's rule
+    picked = contrast_route(plan, trace["qpos"][..., 0] - trace["start_x"], trace["command"],
+                            trace["alive"], fell)
+    if picked is not None:
+        meta["figure5_route"] = {"map_seed": args.seeds[picked[0]], "route": picked[1],
+                                 "noise_seed": args.noise_seeds[0]}
     out.mkdir(parents=True, exist_ok=True)
     text = write_table(results, out, meta)
     print()
@@ -897,7 +904,7 @@ def evaluate(args: Args) -> dict:
     if args.figures:
         plot_table(results, out / "table4.png", first["physics"])
         caption = figure5(plan, trace, fell, first["terrains"], args.seeds,
-                          first["cfg"].ctrl_dt, out / "figure5.png")
+                          first["cfg"].ctrl_dt, out / "figure5.png", picked)
         print(f"figure 5: {caption}")
     if args.figures and args.figure4:
         figure4(args, out / "figure4.png")

@@ -1,6 +1,6 @@
 """Watch the dual layer walk: route videos side by side with a fixed command, or MuJoCo's viewer.
 
-    python play.py --video                 # runs/play/route4_map1000.mp4 (+ --gif PATH for a GIF)
+    python play.py --video                 # runs/play/route4_map1002.mp4 (+ --gif PATH for a GIF)
     python play.py --viewer                # interactive: Up/Down change the speed, Home: selector
 
 --video rolls each evaluation route out in MJX the way evaluate.py does (the paper's Table 4
@@ -64,11 +64,12 @@ class Args:
     the selector chooses again, End back to the start (the viewer's own keys keep their use)."""
     routes: tuple[int, ...] = (4,)
     """Routes: the tile row (0-6) of the start on the map's first column, as in evaluate.py."""
-    map_seed: int = 1000
-    """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). On the default
-    route, in `python evaluate.py`'s Table 4 run with the shipped policies, the fixed 3.5 m/s
-    command falls and the dual layer does not (results/table4.json lists every fall); the noise
-    draws here are play.py's own, so a route's outcome may differ from the table's."""
+    map_seed: int = 1002
+    """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). The default
+    route is Figure 5's, which evaluate.py picks by a rule (results/table4.json's
+    meta.figure5_route; docs/implementation.md, item 32): there, in Table 4's run with the shipped
+    policies, the fixed 3.5 m/s command falls and the dual layer, slowing down just before, does
+    not. The noise draws here are play.py's own, so the outcome may differ from the table's."""
     seconds: float = 10.0
     """Length of a route (s); evaluate.py's routes are 10 s."""
     compare_speed: float = 3.5

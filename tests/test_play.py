@@ -3,6 +3,7 @@ are right, the routes run in evaluate.py's env, the selector decides on its own 
 observation, and --viewer without a display refuses in one line."""
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -37,7 +38,7 @@ def test_video_is_written_and_decodes(tmp_path, cache_env):
          "--gif", str(gif), "--gif-seconds", "0.4", "--gif-fps", "5", "--gif-width", "96"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    path = tmp_path / "videos" / "route2_map1000.mp4"
+    path = tmp_path / "videos" / "route2_map1002.mp4"
     assert path.is_file() and "route 2: dual layer" in out.stdout, out.stdout
     frames = iio.imread(path, index=None)
     assert frames.shape == (4, 48, 128, 3), frames.shape
@@ -46,6 +47,16 @@ def test_video_is_written_and_decodes(tmp_path, cache_env):
     assert np.abs(left - right).mean() > 1.0
     gif_frames = iio.imread(gif, index=None)
     assert gif_frames.shape[:3] == (2, 36, 96), gif_frames.shape
+
+
+def test_default_route_is_figure5s():
+    """play.py's default route is the one evaluate.py's rule picked for Figure 5 in the shipped
+    Table 4 run (results/table4.json), not one chosen by hand."""
+    picked = json.loads((REPO / "results" / "table4.json").read_text())["meta"]["figure5_route"]
+    args = play.Args()
+    assert (args.map_seed, args.routes, args.noise_seed) == (picked["map_seed"],
+                                                              (picked["route"],),
+                                                              picked["noise_seed"])
 
 
 def test_frame_qpos_interpolates_policy_steps():
