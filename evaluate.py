@@ -777,8 +777,9 @@ def crossing_report(args: Args, out: Path) -> dict:
     counts = np.zeros((len(TIERS), columns, 5))  # robots, falls, crossed, time, falls before
     for walk, trace in run_rollout(env, plan, params, experts, {}, args.chunks, args.noise_seeds,
                                    handover, sim, start_speed=HANDOVER_SPEED):
-        c = crossing_counts(trace, walk.fell, size, cfg.ctrl_dt).sum(axis=0)  # [R, 4]
-        np.add.at(counts, (tested, plan.route), np.concatenate([np.ones((tested.size, 1)), c], 1))
+        c = crossing_counts(trace, walk.fell, size, cfg.ctrl_dt)  # [maps, R, 4]
+        tiles = np.ones(c.shape[:-1] + (1,))  # one tile per robot and map
+        np.add.at(counts, (tested, plan.route), np.concatenate([tiles, c], -1).sum(axis=0))
     classes = [tile_class(*terrain_lib.crossing_class(j)) for j in range(columns)]
     table = {f"{s}": {name: {"tiles": int(n), "falls": int(f), "crossed": int(x),
                              "mean_cross_s": float(t / x) if x else None,

@@ -7,8 +7,9 @@
 #   mujoco    python evaluate.py --engine mujoco --track-speed              -> results/mujoco/
 #   ablation  python scripts/ablation.py                                    -> results/ablation/
 #   crossing  python evaluate.py --crossing                                 -> results/crossing.md
-#   crossing_mujoco  python evaluate.py --crossing --engine mujoco          -> results/mujoco/
-# Every part adds `--variants NAME ...` for the selector variants installed in
+#   crossing_mujoco  python evaluate.py --crossing --engine mujoco --noise-seeds 0 1 -> results/mujoco/
+#             (two noise seeds: the converged solver is slower on a CPU)
+# Every part but the crossings (experts only) adds `--variants NAME ...` for the variants in
 # assets/selectors/<name>/ (the names of dual_layer.policy.SELECTOR_VARIANTS that
 # scripts/train_all.sh trains), so that each variant has its row in every table; at the end
 # scripts/results_page.py rewrites results/README.md from every results file's meta. results/h100/
@@ -48,7 +49,7 @@ command_of() {
     mujoco) echo "evaluate.py --engine mujoco --track-speed$with_variants" ;;
     ablation) echo "scripts/ablation.py$with_variants" ;;
     crossing) echo "evaluate.py --crossing" ;;
-    crossing_mujoco) echo "evaluate.py --crossing --engine mujoco" ;;
+    crossing_mujoco) echo "evaluate.py --crossing --engine mujoco --noise-seeds 0 1" ;;
   esac
 }
 

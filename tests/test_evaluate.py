@@ -621,15 +621,15 @@ def test_crossing_counts_falls_and_time_per_tile():
 def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, capsys):
     experts = tmp_path / "experts"
     shutil.copytree(random_checkpoints / "experts", experts)
-    args = evaluate.parse_args(["--crossing", "--seeds", "1000", "--noise-seeds", "0",
+    args = evaluate.parse_args(["--crossing", "--seeds", "1000", "1001", "--noise-seeds", "0",
                                 "--episodes", "1", "--expert-dir", str(experts)])
     found = evaluate.crossing_report(args, tmp_path / "out")
     data = json.loads((tmp_path / "out" / "crossing.json").read_text())
     assert data["experts"] == found["experts"] and list(found["experts"]) == [f"{s}" for s in TIERS]
     for cells in found["experts"].values():
         assert list(cells) == [routes.tile_class(*T.crossing_class(j)) for j in range(16)]
-        for c in cells.values():  # one map, one noise seed: one tile each
-            assert c["tiles"] == 1 and c["falls"] + c["crossed"] <= 1
+        for c in cells.values():  # two maps, one noise seed: two tiles each
+            assert c["tiles"] == 2 and c["falls"] + c["crossed"] <= 2
             assert c["falls_before_the_tile"] <= c["falls"]
             assert (c["mean_cross_s"] is None) == (c["crossed"] == 0)
     h = found["hazards"]
@@ -637,10 +637,10 @@ def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, capsys)
     assert h["met"] == (h["own_falls"] <= 0.15 and h["fast_falls"] >= 3 * h["own_falls"])
     bound = found["rule_bound"]
     assert routes.uniform_rule(bound["best_fixed"]) and not routes.uniform_rule(bound["best"])
-    assert bound["pairs"] == 1 and bound["verdict"] == "no order"  # one pair: no s.e.
+    assert bound["pairs"] == 2 and bound["verdict"] in ("ahead", "behind", "no order")
     assert bound["lead_m"] == pytest.approx(bound["rules"][bound["best"]]["mean_m"]
                                             - bound["rules"][bound["best_fixed"]]["mean_m"])
-    assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 --episodes 1")
+    assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 1001 --episodes 1")
     assert data["meta"]["handover_speed"] == 3.5 and data["meta"]["engine"]["engine"] == "mjx"
     table = (tmp_path / "out" / "crossing.md").read_text()
     assert len([line for line in table.splitlines() if line.startswith("| ")]) == 17
