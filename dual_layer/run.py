@@ -102,14 +102,19 @@ def command_line(script: str, args, default, first: Sequence[str] = ()) -> str:
 # ----------------------------------------------------------------------------------------------
 
 def git_commit() -> str:
-    """The checkout's commit, with '-dirty' when tracked files differ from it; 'unknown' outside
-    git."""
+    """The checkout's commit, with '-dirty' when tracked files outside results/ differ from it
+    (results written earlier and not yet committed change no result); 'unknown' outside git."""
     try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"], cwd=REPO,
-                             capture_output=True, text=True, timeout=10)
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=10)
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                  ".", ":(exclude)results"], cwd=REPO, capture_output=True,
+                                 text=True, timeout=10)
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+    if head.returncode or changed.returncode or not head.stdout.strip():
+        return "unknown"
+    return head.stdout.strip() + ("-dirty" if changed.stdout.strip() else "")
 
 
 def machine() -> str:

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 import evaluate
+from dual_layer import run as run_lib
 from dual_layer.policy import SELECTOR_VARIANTS
 from dual_layer.routes import installed_variants
 
@@ -279,3 +280,25 @@ def test_a_chunk_shorter_than_the_compile_is_named(tmp_path):
     assert cells[1] == "ppo_0.5 ppo_1.5 ppo_2.5 ppo_3.5" and cells[2] == "1" and cells[4] == "0"
     assert 10 <= int(cells[3]) < 90 and cells[-1] == "cpu"
     assert table in r.stdout
+
+
+def test_commit_is_dirty_for_changed_code_not_for_changed_results(tmp_path, monkeypatch):
+    """A result's provenance: the commit, '-dirty' once a tracked file outside results/ differs
+    from it (results written before and not committed yet change no result)."""
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True,  # noqa: E731
+                                    capture_output=True, text=True).stdout.strip()
+    monkeypatch.setattr(run_lib, "REPO", tmp_path)
+    assert run_lib.git_commit() == "unknown"  # not a repository (tmp_path is outside any)
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "table.json").write_text("1")
+    (tmp_path / "code.py").write_text("x = 1")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    head = git("rev-parse", "HEAD")
+    assert run_lib.git_commit() == head
+    (tmp_path / "results" / "table.json").write_text("2")
+    (tmp_path / "notes.txt").write_text("untracked")
+    assert run_lib.git_commit() == head
+    (tmp_path / "code.py").write_text("x = 2")
+    assert run_lib.git_commit() == head + "-dirty"
