@@ -7,8 +7,7 @@
 #   mujoco    python evaluate.py --engine mujoco --track-speed              -> results/mujoco/
 #   ablation  python scripts/ablation.py                                    -> results/ablation/
 #   crossing  python evaluate.py --crossing                                 -> results/crossing.md
-#   crossing_mujoco  python evaluate.py --crossing --engine mujoco --noise-seeds 0 1 -> results/mujoco/
-#             (two noise seeds: the converged solver is slower on a CPU)
+#   crossing_mujoco  python evaluate.py --crossing --engine mujoco          -> results/mujoco/
 # Every part but the crossings (experts only) adds `--variants NAME ...` for the variants in
 # assets/selectors/<name>/ (the names of dual_layer.policy.SELECTOR_VARIANTS that
 # scripts/train_all.sh trains), so that each variant has its row in every table; at the end
@@ -49,7 +48,7 @@ command_of() {
     mujoco) echo "evaluate.py --engine mujoco --track-speed$with_variants" ;;
     ablation) echo "scripts/ablation.py$with_variants" ;;
     crossing) echo "evaluate.py --crossing" ;;
-    crossing_mujoco) echo "evaluate.py --crossing --engine mujoco --noise-seeds 0 1" ;;
+    crossing_mujoco) echo "evaluate.py --crossing --engine mujoco" ;;
   esac
 }
 
