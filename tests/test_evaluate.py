@@ -618,7 +618,9 @@ def test_crossing_counts_falls_and_time_per_tile():
     assert c[0].tolist() == [[0, 1, 4.0, 0], [1, 0, 0.0, 0], [1, 0, 0.0, 1], [0, 0, 0.0, 0]]
 
 
-def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, capsys):
+def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, monkeypatch):
+    # 4 s episodes: time for a robot at 3.5 m/s from the first tile's centre to cross the second
+    monkeypatch.setattr(evaluate, "CROSSING_EPISODE_S", 4.0)
     experts = tmp_path / "experts"
     shutil.copytree(random_checkpoints / "experts", experts)
     args = evaluate.parse_args(["--crossing", "--seeds", "1000", "1001", "--noise-seeds", "0",
@@ -642,6 +644,7 @@ def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, capsys)
                                             - bound["rules"][bound["best_fixed"]]["mean_m"])
     assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 1001 --episodes 1")
     assert data["meta"]["handover_speed"] == 3.5 and data["meta"]["engine"]["engine"] == "mjx"
+    assert data["meta"]["episode_s"] == 4.0 and data["meta"]["handover_reach_m"] == pytest.approx(1.4)
     table = (tmp_path / "out" / "crossing.md").read_text()
     assert len([line for line in table.splitlines() if line.startswith("| ")]) == 17
     assert "Rule bound" in table and ("met." if h["met"] else "not met.") in table
