@@ -1,8 +1,9 @@
 """Table 4 of the paper from the shipped experts and selectors, with its breakdown and Figures 4-5,
-and the report of one expert.
+the report of one expert, and the crossing report.
 
-    python evaluate.py                                   # Table 4 on 10 unseen maps x 7 routes
+    python evaluate.py                                   # Table 4: 10 maps x 7 routes x 5 seeds
     python evaluate.py --expert assets/experts/3.5/policy.msgpack   # one expert's report
+    python evaluate.py --crossing                        # can slowing down pay?
     python evaluate.py --variants look fast fall hard all   # the selector variants as methods 7-11
 
 The paper (Zhang et al., Appl. Sci. 14(19):8697, 2024, §3, Table 4) compares the distance the Go1
@@ -12,7 +13,9 @@ walks forward in 10 s under six control methods:
   6    the dual layer: the selector picks the command and the matching expert.
 Every method walks the same routes: on each evaluation map (the 7x7 mixed layout, seeds
 terrain.EVAL_SEEDS, disjoint from every training seed) a robot starts at the centre of each tile of
-the grid's first column facing +x (10 s at 3.5 m/s stays on the map). Distance = displacement
+the grid's first column facing +x (10 s at 3.5 m/s stays on the map), once per noise seed
+(--noise-seeds, five by default); each selector's lead over the furthest fixed command is paired
+over (map, noise seed). Distance = displacement
 along the initial heading; a fall stops the distance where the robot fell. All routes of all
 methods run as one batch through one compiled rollout (dual_layer/routes.py, each policy step
 dual_layer.policy's dual-layer step), in a few chunks so that progress shows.
@@ -40,7 +43,9 @@ Outputs under --out (by default results/, and results/mujoco/ for the plain-MuJo
 table4.md, table4.json, table4.png (ours beside the paper), breakdown.md (distance and falls per
 terrain type and per tile class), figure4.png (training curves from the log.csv files beside the
 checkpoints), figure5.png (frames rendered by dual_layer/render.py when an offscreen OpenGL is
-available, and speed and command along that route), speed_tracking.md/.json (--track-speed).
+available, and speed and command along that route), speed_tracking.md/.json (--track-speed),
+crossing.md/.json (--crossing: each expert's falls and time on one tile of each class after a
+handover from 3.5 m/s, and the terrain-type rules' bound: can slowing down pay?).
 Each table's header and json name the engine and its solver settings.
 
 A run repeats bit for bit on one machine, on a GPU too: this module turns on XLA's deterministic

@@ -9,10 +9,13 @@ bench/contact_slots.py.
   - `make_rollout` / `run_rollout`: every route of every method as one batch, each policy step
     the dual layer's (`dual_layer.policy.dual_layer_step`), in MJX or in plain MuJoCo
     (`MujocoEngine`, a converged solver as a deployment simulator runs it);
-  - the route statistics (distance, falls and the tiles they happened on, commands) and the
-    markdown helpers of the tables;
+  - the route statistics (distance, falls and the tiles they happened on, commands), their merge
+    over noise seeds and the paired leads (`merge_seeds`, `paired_lead`, `paired_verdict`), and
+    the markdown helpers of the tables;
   - `load_policies`, `run_methods`, `run_meta`: the experts and selectors a set of methods needs,
     their rollout on the evaluation maps per noise seed, and the provenance of a result;
+  - the terrain-type speed rules (`RULES`, `run_rules`, `rule_bound`) of
+    scripts/rule_commands.py and evaluate.py --crossing;
   - the ground of an expert's own report (`report_env_config`, `own_terrain_start`,
     `first_column_start`);
   - `choice_report`: a selector's chosen speeds per terrain type (choices.md, choices.png).
@@ -209,8 +212,8 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, chunk_ticks: int,
     """(start, chunk): start(params, noise_seed) -> Walk places the robots (at the centre of
     their route's tile of the first column facing +x, the trunk moving at start_speed m/s),
     their observation noise drawn from noise_seed; chunk(params, experts, sels, walk) -> (walk,
-    trace) runs `chunk_ticks` ticks of plan.tick policy steps. Both compile once and serve every map set of
-    the env's shapes and every noise seed.
+    trace) runs `chunk_ticks` ticks of plan.tick policy steps. Both compile once and serve every
+    map set of the env's shapes and every noise seed.
 
     sels: {name: SelectorNet} of each of plan.selectors. command_rule(params, state) -> [maps, R]
     tier index, optional: where it is >= 0 it replaces the robot's command at each decision

@@ -451,7 +451,8 @@ def test_merge_seeds_averages_distances_and_counts_every_episode():
 
 
 def test_paired_verdict_needs_two_standard_errors():
-    assert routes.paired_verdict(1.0, 0.4) == "ahead" and routes.paired_verdict(-1.0, 0.4) == "behind"
+    assert routes.paired_verdict(1.0, 0.4) == "ahead"
+    assert routes.paired_verdict(-1.0, 0.4) == "behind"
     assert routes.paired_verdict(1.0, 0.6) == "no order"
     assert routes.paired_verdict(5.0, float("nan")) == "no order"
 
@@ -644,7 +645,8 @@ def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, monkeyp
                                             - bound["rules"][bound["best_fixed"]]["mean_m"])
     assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 1001 --episodes 1")
     assert data["meta"]["handover_speed"] == 3.5 and data["meta"]["engine"]["engine"] == "mjx"
-    assert data["meta"]["episode_s"] == 4.0 and data["meta"]["handover_reach_m"] == pytest.approx(1.4)
+    assert data["meta"]["episode_s"] == 4.0
+    assert data["meta"]["handover_reach_m"] == pytest.approx(1.4)
     table = (tmp_path / "out" / "crossing.md").read_text()
     assert len([line for line in table.splitlines() if line.startswith("| ")]) == 17
     assert "Rule bound" in table and ("met." if h["met"] else "not met.") in table
