@@ -920,12 +920,19 @@ def run_rules(experts: Experts, seeds: Sequence[int], episodes: int, noise_seeds
 
 
 def rule_bound(runs: list[dict]) -> dict:
-    """The furthest rule whose tier changes with the terrain against the furthest fixed command
-    (`uniform_rule`), paired over (map, noise seed): {"rules": {rule: {"mean_m", "falls"}},
-    "best", "best_fixed", "lead_m", "se_m", "pairs", "verdict"}. runs: run_rules' seeds."""
-    dist = {name: np.stack([r[name]["dist"] for r in runs]) for name in RULES}
-    rules = {name: {"mean_m": float(d.mean()), "falls": sum(r[name]["falls"] for r in runs)}
-             for name, d in dist.items()}
+    """Every rule's statistics and the bound, from run_rules' seeds, paired over (map, noise
+    seed): {"rules": {rule: {"mean_m", "std_over_maps_m", "falls", "routes", "lead_m",
+    "lead_se_m", "pairs"}} (lead over the first rule, 3.5 m/s everywhere), and the furthest rule
+    whose tier changes with the terrain against the furthest fixed command (`uniform_rule`):
+    "best", "best_fixed", "lead_m", "se_m", "pairs", "verdict"."""
+    dist = {name: np.stack([r[name]["dist"] for r in runs]) for name in RULES}  # [seeds, maps, R]
+    fast = dist[next(iter(RULES))]
+    rules = {}
+    for name, d in dist.items():
+        lead, se, pairs = paired_lead(d, fast)
+        rules[name] = {"mean_m": float(d.mean()), "std_over_maps_m": float(d.mean((0, 2)).std()),
+                       "falls": sum(r[name]["falls"] for r in runs), "routes": int(d.size),
+                       "lead_m": lead, "lead_se_m": se, "pairs": pairs}
     fixed = max((n for n in RULES if uniform_rule(n)), key=lambda n: rules[n]["mean_m"])
     best = max((n for n in RULES if len(set(RULES[n].values())) > 1),
                key=lambda n: rules[n]["mean_m"])

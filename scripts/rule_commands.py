@@ -28,8 +28,6 @@ from typing import ClassVar, Optional, Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
-
 import terrain as terrain_lib  # noqa: E402
 from dual_layer import routes  # noqa: E402
 from dual_layer import run as run_lib  # noqa: E402
@@ -73,17 +71,10 @@ def run(args: Args) -> dict:
     t = time.time()
     runs = list(routes.run_rules(experts, args.seeds, args.routes, args.noise_seeds, args.ahead,
                                  args.noise_level, args.difficulty))
-    fast = np.stack([r[FAST]["dist"] for r in runs])
-    out = {}
-    for name in RULES:
-        d = np.stack([r[name]["dist"] for r in runs])  # [seeds, maps, routes]
-        lead, se, pairs = routes.paired_lead(d, fast)
-        out[name] = {"mean_m": float(d.mean()), "std_over_maps_m": float(d.mean((0, 2)).std()),
-                     "falls": sum(r[name]["falls"] for r in runs), "routes": int(d.size),
-                     "lead_m": lead, "lead_se_m": se, "pairs": pairs}
+    out = routes.rule_bound(runs)["rules"]
     print(f"done in {time.time() - t:.0f} s\n")
     print(f"| rule (looks {args.ahead} m ahead) | distance (m) | lead over {FAST} (m, paired "
-          f"over {pairs} (map, noise seed) pairs) | falls |\n|---|---|---|---|")
+          f"over {out[FAST]['pairs']} (map, noise seed) pairs) | falls |\n|---|---|---|---|")
     for name, r in out.items():
         print(f"| {name} | {r['mean_m']:.1f} +- {r['std_over_maps_m']:.1f} | "
               f"{r['lead_m']:+.2f} +- {r['lead_se_m']:.2f} | {r['falls']} / {r['routes']} |")
