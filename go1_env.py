@@ -136,10 +136,9 @@ TIER_REWARDS = {
 
 
 # The experts' training recipe beyond the paper, keyed by tier (docs/implementation.md, "Training
-# recipe"): the Table 2 row whose ground each trains on (the 3.5 m/s row is nearly flat, so the
-# 3.5 m/s expert trains on the 2.5 m/s row's) and the top of the handover starts (the selector
-# hands a running robot to a slower expert, so the three slower ones learn to take over at speed).
-TIER_GROUND = {0.5: 0.5, 1.5: 1.5, 2.5: 2.5, 3.5: 2.5}
+# recipe"): the top of the handover starts (the selector hands a running robot to a slower
+# expert, so the three slower ones learn to take over at speed). Each expert trains on its own
+# Table 2 row, as in the paper (EnvConfig.terrain_tier picks another).
 TIER_START_SPEED = {0.5: 3.5, 1.5: 3.5, 2.5: 3.5, 3.5: 0.0}
 
 
@@ -154,9 +153,9 @@ class EnvConfig:
     """The map. terrain.layout 'train' builds the tier's training grid (terrain.tier is set to
     `terrain_tier`, by default `tier`); 'eval' the paper's 7x7 mixed grid; 'flat' a flat grid."""
     terrain_tier: Optional[float] = None
-    """Train layout: the tier whose Table 2 row builds the training ground; None = the tier's
-    recipe (TIER_GROUND: its own row, as in the paper, but the 2.5 m/s row for the 3.5 m/s expert,
-    whose own row is nearly flat)."""
+    """Train layout: the tier whose Table 2 row builds the training ground; None = the tier's own
+    row, as in the paper (2.5 for the 3.5 m/s expert is the 'hard-ground' recipe, on harder ground
+    than its own, nearly flat row)."""
     contacts: Literal["legs", "legs_shins", "feet"] = "legs"
     """Geoms that touch the terrain: 'legs' = feet, knees, thighs, hips and 4 trunk spheres (20
     spheres); 'legs_shins' adds a mid-calf sphere per leg (24); 'feet' = the 4 feet only (a fall is
@@ -332,9 +331,7 @@ class EnvConfig:
     @property
     def ground_tier(self) -> float:
         """The tier whose Table 2 row builds the train layout's ground."""
-        if self.terrain_tier is not None:
-            return self.terrain_tier
-        return TIER_GROUND.get(self.tier, self.tier)
+        return self.tier if self.terrain_tier is None else self.terrain_tier
 
     @property
     def start_speed_top(self) -> float:

@@ -1,6 +1,6 @@
 """Watch the dual layer walk: route videos side by side with a fixed command, or MuJoCo's viewer.
 
-    python play.py --video                 # runs/play/route4_map1002.mp4 (+ --gif PATH for a GIF)
+    python play.py --video                 # runs/play/route5_map1005.mp4 (+ --gif PATH for a GIF)
     python play.py --viewer                # interactive: Up/Down change the speed, Home: selector
 
 --video rolls each evaluation route out in MJX the way evaluate.py does (the paper's Table 4
@@ -62,9 +62,9 @@ class Args:
     """Open MuJoCo's interactive viewer on the first route instead (needs a display). Keys: Up /
     Down a faster / slower fixed command (0.5 / 1.5 / 2.5 / 3.5 m/s, each with its expert), Home
     the selector chooses again, End back to the start (the viewer's own keys keep their use)."""
-    routes: tuple[int, ...] = (4,)
+    routes: tuple[int, ...] = (5,)
     """Routes: the tile row (0-6) of the start on the map's first column, as in evaluate.py."""
-    map_seed: int = 1002
+    map_seed: int = 1005
     """Terrain seed of the map (evaluate.py's maps: 1000-1009, unseen in training). The default
     route is Figure 5's, which evaluate.py picks by a rule (results/table4.json's
     meta.figure5_route; docs/implementation.md, item 32): there, in Table 4's run with the shipped

@@ -7,8 +7,9 @@ and Speed Control in Complex Environments", Appl. Sci. 14(19):8697, 2024 (§2.7,
 expert per speed tier, trained on its own row of Table 2 with the Table 1 rewards, by PPO as in
 rsl_rl v1.0.2 / legged_gym. Beyond the paper, which gives no PPO settings: rsl_rl's
 hyperparameters, an observation normaliser saved with the policy, and a per-tier recipe in the
-defaults (go1_env.TIER_REWARDS; TIER_GROUND: the 3.5 m/s expert on the 2.5 m/s row;
-TIER_START_SPEED: handover starts for the slower three; TIER_STEPS below).
+defaults (go1_env.TIER_REWARDS; TIER_START_SPEED: handover starts for the slower three;
+TIER_STEPS below). `--env.terrain-tier` trains on another row's ground (2.5 for the 3.5 m/s
+expert: the 'hard-ground' recipe).
 
 Outputs in the run folder, rewritten at every checkpoint: checkpoint.msgpack + envstate.msgpack
 (for --resume), policy.msgpack (the expert that ddqn_speed.py and evaluate.py load), log.csv and
@@ -44,7 +45,7 @@ from dual_layer.policy import save_policy
 from dual_layer.run import CheckpointError
 from go1_env import EnvConfig, EnvError, NUM_ACTIONS, OBS_SIZE
 
-# Training length per tier; with go1_env.TIER_GROUND / TIER_START_SPEED / TIER_REWARDS the recipe
+# Training length per tier; with go1_env.TIER_START_SPEED / TIER_REWARDS the recipe
 # of `python ppo_expert.py --speed S`. The 1.5 m/s expert learns slowest of the four (its terrain
 # curriculum leaves level 0 only after about 80 M steps), so it takes twice the steps.
 TIER_STEPS = {0.5: 100_000_000, 1.5: 200_000_000, 2.5: 100_000_000, 3.5: 100_000_000}

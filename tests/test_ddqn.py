@@ -618,15 +618,17 @@ def test_second_signal_exits_at_once(expert_dir, tmp_path, cache_env):
 
 # -- flags and bad input --------------------------------------------------------------------------
 
-def test_shipped_selectors_are_the_recipes_over_the_shipped_experts():
-    """assets/selectors: each selector.msgpack loads alone, was trained over the very expert files
-    shipped in assets/experts, and its saved Args are its kind's recipe (`python ddqn_speed.py`,
+@pytest.mark.parametrize("root", ["assets", "assets/hard_ground"])
+def test_shipped_selectors_are_the_recipes_over_the_shipped_experts(root):
+    """<root>/selectors: each selector.msgpack loads alone, was trained over the very expert files
+    shipped in <root>/experts, and its saved Args are its kind's recipe (`python ddqn_speed.py`,
     `python ddqn_speed.py --experts single`; a variant folder's: `python ddqn_speed.py` with its
-    SELECTOR_VARIANTS flags), host settings aside, run to its end."""
-    _, files = load_experts(REPO / "assets" / "experts", TIERS)
+    SELECTOR_VARIANTS flags), host settings aside, run to its end. assets/ holds the paper's
+    recipe, assets/hard_ground/ the hard-ground one (its 3.5 m/s expert on the 2.5 m/s row)."""
+    _, files = load_experts(REPO / root / "experts", TIERS)
     # the recipe's settings, host settings aside (a file may hold settings since removed)
     plain = lambda d, keys: {k: d.get(k) for k in keys if k not in ddqn_speed.HOST_FIELDS}  # noqa: E731
-    folders = sorted(p.name for p in (REPO / "assets" / "selectors").iterdir() if p.is_dir())
+    folders = sorted(p.name for p in (REPO / root / "selectors").iterdir() if p.is_dir())
     assert set(folders) <= {"four", "single", *policy.SELECTOR_VARIANTS}, folders
     assert {"four", "single"} <= set(folders)
     for name in folders:
@@ -636,7 +638,7 @@ def test_shipped_selectors_are_the_recipes_over_the_shipped_experts():
                 out_dir=None)
         else:
             recipe = ddqn_speed.recipe(name)
-        path = REPO / "assets" / "selectors" / name / "selector.msgpack"
+        path = REPO / root / "selectors" / name / "selector.msgpack"
         sel = load_selector(path)
         assert sel.speeds == recipe.speeds and policy.same_experts(sel.trained_over, files)
         saved = json.loads(read_blob(path)["args"])

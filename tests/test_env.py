@@ -787,8 +787,8 @@ def test_terrain_tier_builds_another_rows_ground_only():
     assert fast.terrain == own.terrain
     np.testing.assert_array_equal(T.make_terrain(fast.terrain).heights, T.make_terrain(own.terrain).heights)
     assert fast.commands == T.TABLE2[3.5].command_range and fast.reward_scales == go1_env.TIER_REWARDS[3.5]
-    # the tier recipe: the 3.5 m/s expert trains on the 2.5 m/s row unless told its own
-    assert go1_env.EnvConfig(tier=3.5).terrain.tier == 2.5
+    # by default every expert trains on its own row, as in the paper
+    assert go1_env.EnvConfig(tier=3.5).terrain.tier == 3.5
     assert go1_env.EnvConfig(tier=3.5, terrain_tier=3.5).terrain.tier == 3.5
     evaluation = go1_env.EnvConfig(tier=3.5, terrain_tier=2.5, terrain=T.TerrainConfig(layout="eval"))
     assert evaluation.terrain == T.TerrainConfig(layout="eval")

@@ -666,7 +666,7 @@ def test_expert_report_counts_falls_per_terrain_level(random_checkpoints, tmp_pa
     assert all(0 <= f <= n for f, n in zip(r["falls_by_level"], r["episodes_by_level"]))
     assert sum(r["falls_by_level"]) == round(r["fall_rate"] * 12)
     assert r["fall_rate"] > 0  # this expert falls: the counts are not trivially zero
-    assert r["terrain_row"] == go1_env.TIER_GROUND[3.5]  # the tier's recipe: the 2.5 m/s row
+    assert r["terrain_row"] == 3.5  # its own row, as in the paper
     # its targets bend the knees 0.5 rad past the top of their range: they leave it on most steps
     assert r["knee_in_range"] < 0.5 and 0.0 <= r["joint_speed_ok"] <= 1.0
     assert r["physics"]["engine"] == "mjx" and r["randomize"] == "off"
@@ -686,12 +686,12 @@ def test_expert_report_in_plain_mujoco(random_checkpoints):
 
 def test_expert_report_uses_the_ground_the_expert_trained_on(random_checkpoints):
     """An expert trained with --env.terrain-tier is reported on that row's ground, with its own
-    commands; one without, on its tier's recipe row (go1_env.TIER_GROUND: 2.5 for 3.5 m/s)."""
+    commands (2.5 for 3.5 m/s: the hard-ground recipe); one without, on its own row."""
     own = policy.load_policy(random_checkpoints / "experts" / "3.5" / "policy.msgpack")
-    moved_env = dict(own.env_config, terrain_tier=0.5)
+    moved_env = dict(own.env_config, terrain_tier=2.5)
     moved = routes.report_env_config(moved_env, 3.5, "train", 0)
     mine = routes.report_env_config(own.env_config, 3.5, "train", 0)
-    assert moved.terrain.tier == 0.5 and mine.terrain.tier == go1_env.TIER_GROUND[3.5] == 2.5
+    assert moved.terrain.tier == 2.5 and mine.terrain.tier == 3.5
     assert moved.commands == mine.commands == T.TABLE2[3.5].command_range
     assert moved.noise_level == 0.0 and not moved.auto_reset and not moved.curriculum
     assert mine.randomize == "off"  # the nominal robot, whatever the expert trained with

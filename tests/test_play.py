@@ -38,7 +38,7 @@ def test_video_is_written_and_decodes(tmp_path, cache_env):
          "--gif", str(gif), "--gif-seconds", "0.4", "--gif-fps", "5", "--gif-width", "96"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    path = tmp_path / "videos" / "route2_map1002.mp4"
+    path = tmp_path / "videos" / "route2_map1005.mp4"
     assert path.is_file() and "route 2: dual layer" in out.stdout, out.stdout
     frames = iio.imread(path, index=None)
     assert frames.shape == (4, 48, 128, 3), frames.shape
