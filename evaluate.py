@@ -140,7 +140,8 @@ class Args:
     """With --figures, also Figure 4: the training curves from the log.csv beside each checkpoint,
     the same under every evaluation setting."""
     expert: Optional[str] = None
-    """Report this one expert (a policy.msgpack) instead of running Table 4."""
+    """Report this one expert (a policy.msgpack) instead of running Table 4; printed, and with
+    --out written to its speed_tracking.md / .json."""
     crossing: bool = False
     """Instead of Table 4, the crossing report (crossing.md): whether slowing down can pay, from
     each expert's falls and time on one tile of each class after a handover from 3.5 m/s, and
@@ -660,12 +661,14 @@ def print_expert_report(report: dict, episodes: int) -> None:
 
 
 def speed_report(args: Args, out: Path) -> None:
-    """speed_tracking.md / .json: the report of each of the four experts of --expert-dir, in the
-    engine of --engine, with a yes / no per target (TARGETS, speed_on_target)."""
+    """speed_tracking.md / .json: the report of each of the four experts of --expert-dir (of
+    --expert alone, if given), in the engine of --engine, with a yes / no per target (TARGETS,
+    speed_on_target)."""
     reports = []
-    for s in TIERS:
-        report = expert_report(Path(args.expert_dir) / f"{s}" / "policy.msgpack",
-                               args.expert_episodes, args.engine, args.workers)
+    paths = [args.expert] if args.expert else [
+        Path(args.expert_dir) / f"{s}" / "policy.msgpack" for s in TIERS]
+    for path in paths:
+        report = expert_report(path, args.expert_episodes, args.engine, args.workers)
         print_expert_report(report, args.expert_episodes)
         reports.append(report)
     physics = reports[0]["flat"]["physics"]
@@ -955,8 +958,11 @@ def main(args: Args) -> None:
         elif args.expert:
             if not Path(args.expert).is_file():
                 raise CheckpointError(f"missing expert {args.expert}")
-            print_expert_report(expert_report(args.expert, args.expert_episodes, args.engine,
-                                              args.workers), args.expert_episodes)
+            if args.out is None:
+                print_expert_report(expert_report(args.expert, args.expert_episodes,
+                                                  args.engine, args.workers), args.expert_episodes)
+            else:  # the report of this expert alone, written
+                speed_report(args, Path(args.out))
         else:
             evaluate(args)
     except CHECKPOINT_ERRORS as e:

@@ -829,13 +829,21 @@ def test_expert_flag_prints_one_experts_report(monkeypatch, tmp_path, capsys):
     path = tmp_path / "1.5" / "policy.msgpack"
     path.parent.mkdir()
     path.write_bytes(b"")  # the rollouts are faked; the file only has to be there
-    evaluate.main(evaluate.parse_args(["--expert", str(path), "--out", str(tmp_path / "out")]))
+    evaluate.main(evaluate.parse_args(["--expert", str(path)]))
     text = capsys.readouterr().out
     assert "expert 1.5 m/s" in text and "mean forward speed 1.360" in text
     assert "knees inside their Table 3 range on 98.0% of the steps" in text
     assert "within its speed limit on 100.0%" in text and "'edges' robot: falls 0.100" in text
     assert "falls by terrain level: 0: 0/2, 1: 1/2" in text and "falls 0.500" in text
-    assert not (tmp_path / "out").exists()  # one expert's report is printed, not written
+    # with --out, also written: that expert's row of speed_tracking.md / .json
+    evaluate.main(evaluate.parse_args(["--expert", str(path), "--out", str(tmp_path / "out")]))
+    assert "mean forward speed 1.360" in capsys.readouterr().out
+    saved = json.loads((tmp_path / "out" / "speed_tracking.json").read_text())
+    assert [r["tier"] for r in saved["experts"]] == [1.5]
+    assert saved["meta"]["command"].startswith("python evaluate.py --out ")
+    rows = [line for line in (tmp_path / "out" / "speed_tracking.md").read_text().splitlines()
+            if line.startswith("| 1.5 |")]
+    assert len(rows) == 1
     with pytest.raises(SystemExit) as e:
         evaluate.main(evaluate.parse_args(["--expert", str(tmp_path / "none.msgpack")]))
     assert e.value.code == 1 and "missing expert" in capsys.readouterr().err
