@@ -857,8 +857,9 @@ def crossing_text(table: dict, classes: list, verdict: dict, bound: dict, meta: 
               f"'{bound['best_fixed']}', {bound['rules'][bound['best_fixed']]['mean_m']:.1f} m: "
               f"{bound['lead_m']:+.2f} +- {bound['se_m']:.2f} m over {bound['pairs']} (map, noise "
               f"seed) pairs, {bound['verdict']}."
-              + ("" if bound["verdict"] == "ahead" else " Where no rule is ahead, no selector "
-                 "will be: the experts or the ground must change first.")]
+              + ("" if bound["verdict"] == "ahead" else " No terrain-type rule is ahead; a "
+                 "selector, which also sees the robot's state, may still be (Table 4's paired "
+                 "leads).")]
     return "\n".join(lines) + "\n"
 
 

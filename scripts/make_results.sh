@@ -11,8 +11,9 @@
 # Every part but the crossings (experts only) adds `--variants NAME ...` for the variants in
 # assets/selectors/<name>/ (the names of dual_layer.policy.SELECTOR_VARIANTS that
 # scripts/train_all.sh trains), so that each variant has its row in every table; at the end
-# scripts/results_page.py rewrites results/README.md from every results file's meta. results/h100/
-# and results/gpu/ are GPU runs this script does not write (their commands: their meta).
+# scripts/results_page.py rewrites results/README.md from every results file's meta. results/gpu/
+# holds GPU runs and results/hard_ground/ the hard-ground recipe's, which this script does not
+# write (their commands: their meta).
 #   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all seven, in this order)
 # --list prints the commands and runs nothing. The parts run one after another; each writes its
 # own files when it ends, so a part that fails leaves the others' files as they are: the script
