@@ -412,11 +412,16 @@ def test_shipped_expert_is_a_light_policy_file(speed):
     recipe = Args(speed=speed)
     meta = policy.meta
     assert len(meta["runs"]) >= 1 and all(r["device"] and r["commit"] for r in meta["runs"])
+    # `--env.terrain-tier S` (the tier's own row) names what the default does: it counts as unset
+    own_row = lambda env: dataclasses.replace(env, terrain_tier=None) if env.terrain_tier == speed else env  # noqa: E731
     for run in meta["runs"]:
         args = tyro.cli(Args, args=shlex.split(run["command"])[2:])
-        host = dict(out_dir=None, resume=None, checkpoint_every_s=recipe.checkpoint_every_s)
+        host = dict(out_dir=None, resume=None, overwrite=False,
+                    checkpoint_every_s=recipe.checkpoint_every_s, env=own_row(args.env))
         assert dataclasses.replace(args, **host) == recipe, run["command"]
     saved_env = with_predated_fields(policy.env_config, recipe.env)
+    if saved_env.get("terrain_tier") == speed:
+        saved_env["terrain_tier"] = None
     assert saved_env == json.loads(json.dumps(dataclasses.asdict(recipe.env)))
     assert meta["iteration"] == recipe.num_iterations and meta["env_steps"] >= ppo_expert.TIER_STEPS[speed]
     assert meta["wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in meta["runs"]), abs=0.1 * len(meta["runs"]))
