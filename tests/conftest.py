@@ -27,14 +27,21 @@ import contextlib
 import dataclasses
 import io
 import os
+import shutil
 import signal
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
 # CPU only, and no device-count flags: a later test forces host devices in its own subprocess.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# JAX's persistent compilation cache, one folder for the whole test run: set by the first process
+# (pytest's, which loads this file before it starts the xdist workers), inherited by the workers
+# and every script subprocess, so that each loads the programs another compiled.
+XLA_CACHE = Path(tempfile.gettempdir()) / f"dual-layer-go1-tests-{os.getpid()}"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(XLA_CACHE))
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
@@ -247,22 +254,20 @@ def unbatch() -> Callable:
 # ----------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="package")
-def compile_cache(tmp_path_factory) -> Path:
-    """JAX's persistent compilation cache, in a fresh folder of this test run, on from first use.
+def compile_cache() -> Path:
+    """JAX's persistent compilation cache of this test run (XLA_CACHE, on from the start).
 
     A training chunk takes ~40 s to compile on CPU and every `train()` call builds (and jits) its
     own closures, so without a cache each run of the same shapes would compile again. Programs of
-    identical HLO are loaded from here instead: by later in-process runs, and by subprocesses given
-    `JAX_COMPILATION_CACHE_DIR` (see `cache_env`). It only skips XLA compilation; tracing, lowering
-    and execution are those of an uncached run."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
+    identical HLO are loaded from here instead: by later in-process runs, by the other worker, and
+    by subprocesses given `JAX_COMPILATION_CACHE_DIR` (see `cache_env`). It only skips XLA
+    compilation; tracing, lowering and execution are those of an uncached run."""
+    return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
 
-    path = tmp_path_factory.mktemp("xla_cache")
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    cc.reset_cache()  # the cache is looked up once per process; make the next compile look again
-    yield path
-    jax.config.update("jax_compilation_cache_dir", None)
-    cc.reset_cache()
+
+def pytest_sessionfinish(session):
+    if os.environ["JAX_COMPILATION_CACHE_DIR"] == str(XLA_CACHE):  # the process that made it
+        shutil.rmtree(XLA_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="package")
