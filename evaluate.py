@@ -248,7 +248,8 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
 
 def paired_leads(plan: Plan, dist, results: dict) -> dict:
     """{method: [lead]} for each selector's method (5 and up): its lead over the furthest fixed
-    command among methods 1-4 run, and method 6's over method 5, each {"over", "mean_m", "se_m",
+    command among methods 1-4 run, method 6's over method 5, and a variant's (7 and up) over
+    methods 5 and 6, each {"over", "mean_m", "se_m",
     "pairs", "verdict"} over (map, noise seed) pairs (paired_lead, paired_verdict). dist [seeds,
     maps, R] per robot of `plan`; every method walks the same routes in the same order."""
     fixed = [m for m in results if m <= 4]
@@ -256,7 +257,8 @@ def paired_leads(plan: Plan, dist, results: dict) -> dict:
     out = {}
     for m in (m for m in results if m >= 5):
         out[m] = []
-        for k in best + ([5] if m == 6 and 5 in results else []):
+        others = [5] if m == 6 else [5, 6] if m >= 7 else []
+        for k in best + [k for k in others if k in results]:
             lead, se, pairs = paired_lead(dist[..., plan.method == m], dist[..., plan.method == k])
             out[m].append({"over": k, "mean_m": lead, "se_m": se, "pairs": pairs,
                            "verdict": paired_verdict(lead, se)})

@@ -359,12 +359,12 @@ def test_end_to_end_writes_table_and_figures(random_checkpoints, tmp_path):
                for line in table.splitlines())
     assert "7 'fastlook': `python ddqn_speed.py --look-ahead-m 0.3 --decision-steps 10`" in table
     data = json.loads((out / "table4.json").read_text())
-    # the selectors' leads: over the furthest fixed command (1 or 4), and 6 over 5, over the
-    # 2 maps x 2 noise seeds; each the paired mean of the two methods' distances
+    # the selectors' leads: over the furthest fixed command (1 or 4), 6 over 5, the variant over
+    # 5 and 6, over the 2 maps x 2 noise seeds; each the paired mean of the two methods' distances
     furthest = max(("1", "4"), key=lambda m: data["methods"][m]["mean_m"])
     for m in ("5", "6", "7"):
         leads = data["methods"][m]["lead"]
-        assert [d["over"] for d in leads] == [int(furthest)] + ([5] if m == "6" else [])
+        assert [d["over"] for d in leads] == [int(furthest)] + {"5": [], "6": [5], "7": [5, 6]}[m]
         for d in leads:
             assert d["pairs"] == 4 and d["verdict"] in ("ahead", "behind", "no order")
             assert d["mean_m"] == pytest.approx(

@@ -219,28 +219,53 @@ def test_make_results_lists_commands_evaluate_accepts():
     r = make_results("--list")
     assert r.returncode == 0 and r.stderr == "", r.stderr
     lines = r.stdout.splitlines()
-    assert [line.split(":")[0] for line in lines] == ["table4", "noise0", "full", "mujoco",
-                                                      "ablation", "crossing", "crossing_mujoco"]
+    assert [line.split(":")[0] for line in lines] == [
+        "table4", "mujoco", "variants", "variants_mujoco", "noise0", "full", "seeds", "ablation",
+        "crossing", "crossing_mujoco"]
+    installed = installed_variants(REPO / "assets" / "selectors")
+    assert installed  # the shipped look/ and all/
     outs = set()
     ablation = load_script("scripts/ablation.py")
     for line in lines:
+        part = line.split(":")[0]
         script, *flags = line.split(": python ")[1].split()
         module = {"evaluate.py": evaluate, "scripts/ablation.py": ablation}[script]
         args = module.parse_args(flags)
         crossing = getattr(args, "crossing", False)  # the experts alone: no selector rows
-        # every other part gives each installed variant its row
-        assert args.variants == (() if crossing else installed_variants(REPO / "assets" /
-                                                                          "selectors"))
+        # the README's two Table 4 commands run methods 1-6; every other part gives each
+        # installed variant its row
+        plain = crossing or part in ("table4", "mujoco")
+        assert args.variants == (() if plain else installed), part
         outs.add((module.out_dir(args), crossing))  # crossing.md beside table4.md
-    assert len(outs) == 7  # no two parts write the same files
-    assert make_results("--list", "mujoco").stdout.splitlines() == [lines[3]]
+    assert len(outs) == 10  # no two parts write the same files
+    assert make_results("--list", "mujoco").stdout.splitlines() == [lines[1]]
+
+
+def test_make_results_skips_the_variants_parts_without_variants(tmp_path):
+    """A checkout whose assets/selectors holds no variant: the variants parts name themselves
+    skipped, the others list as before."""
+    root = tmp_path / "repo"
+    for part in ("scripts", "dual_layer", "go1_env.py", "terrain.py"):
+        (shutil.copytree if (REPO / part).is_dir() else shutil.copy)(REPO / part, root / part)
+    (root / "assets" / "selectors" / "four").mkdir(parents=True)
+    r = subprocess.run(["bash", str(root / "scripts" / "make_results.sh"), "--list", "table4",
+                        "variants", "variants_mujoco", "full"], capture_output=True, text=True,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable},
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == [
+        "table4: python evaluate.py --track-speed",
+        "variants: skipped (no variant installed)",
+        "variants_mujoco: skipped (no variant installed)",
+        "full: python evaluate.py --difficulty 1 1 --out results/full_difficulty --no-figure4"]
 
 
 def test_make_results_refuses_an_unknown_part():
     r = make_results("table", "mujoco")
     assert r.returncode == 2 and r.stdout == ""
-    assert r.stderr.splitlines() == ["error: unknown part 'table'; the parts are: table4 noise0 "
-                                     "full mujoco ablation crossing crossing_mujoco (and --list)"]
+    assert r.stderr.splitlines() == ["error: unknown part 'table'; the parts are: table4 mujoco "
+                                     "variants variants_mujoco noise0 full seeds ablation "
+                                     "crossing crossing_mujoco (and --list)"]
 
 
 def test_make_results_stops_at_a_failing_part(tmp_path):
