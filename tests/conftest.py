@@ -265,7 +265,7 @@ def compile_cache() -> Path:
     return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 
-def pytest_sessionfinish(session):
+def pytest_unconfigure():  # each process at its end; the workers end first
     if os.environ["JAX_COMPILATION_CACHE_DIR"] == str(XLA_CACHE):  # the process that made it
         shutil.rmtree(XLA_CACHE, ignore_errors=True)
 
