@@ -249,9 +249,9 @@ def write_table(results: dict, out: Path, meta: dict) -> str:
 def paired_leads(plan: Plan, dist, results: dict) -> dict:
     """{method: [lead]} for each selector's method (5 and up): its lead over the furthest fixed
     command among methods 1-4 run, method 6's over method 5, and a variant's (7 and up) over
-    methods 5 and 6, each {"over", "mean_m", "se_m",
-    "pairs", "verdict"} over (map, noise seed) pairs (paired_lead, paired_verdict). dist [seeds,
-    maps, R] per robot of `plan`; every method walks the same routes in the same order."""
+    methods 5 and 6, each {"over", "mean_m", "se_m", "pairs", "verdict"} over (map, noise seed)
+    pairs (paired_lead, paired_verdict). dist [seeds, maps, R] per robot of `plan`; every method
+    walks the same routes in the same order."""
     fixed = [m for m in results if m <= 4]
     best = [max(fixed, key=lambda m: results[m]["mean_m"])] if fixed else []
     out = {}
