@@ -257,7 +257,7 @@ def paired_leads(plan: Plan, dist, results: dict) -> dict:
     out = {}
     for m in (m for m in results if m >= 5):
         out[m] = []
-        others = [5] if m == 6 else [5, 6] if m >= 7 else []
+        others = {5: [], 6: [5]}.get(m, [5, 6])  # method 5: none; 6: 5; a variant: 5 and 6
         for k in best + [k for k in others if k in results]:
             lead, se, pairs = paired_lead(dist[..., plan.method == m], dist[..., plan.method == k])
             out[m].append({"over": k, "mean_m": lead, "se_m": se, "pairs": pairs,
@@ -662,10 +662,10 @@ def print_expert_report(report: dict, episodes: int) -> None:
               flush=True)
 
 
-def speed_report(args: Args, out: Path) -> None:
-    """speed_tracking.md / .json: the report of each of the four experts of --expert-dir (of
-    --expert alone, if given), in the engine of --engine, with a yes / no per target (TARGETS,
-    speed_on_target)."""
+def speed_report(args: Args, out: Optional[Path]) -> None:
+    """The report of each of the four experts of --expert-dir (of --expert alone, if given), in
+    the engine of --engine, printed; with `out`, also its table with a yes / no per target
+    (TARGETS, speed_on_target), printed and written to speed_tracking.md / .json there."""
     reports = []
     paths = [args.expert] if args.expert else [
         Path(args.expert_dir) / f"{s}" / "policy.msgpack" for s in TIERS]
@@ -673,6 +673,8 @@ def speed_report(args: Args, out: Path) -> None:
         report = expert_report(path, args.expert_episodes, args.engine, args.workers)
         print_expert_report(report, args.expert_episodes)
         reports.append(report)
+    if out is None:
+        return
     physics = reports[0]["flat"]["physics"]
     yes = lambda ok: "yes" if ok else "no"  # noqa: E731
     levels = " / ".join(str(i) for i in range(len(reports[0]["train"]["falls_by_level"])))
@@ -961,11 +963,7 @@ def main(args: Args) -> None:
         elif args.expert:
             if not Path(args.expert).is_file():
                 raise CheckpointError(f"missing expert {args.expert}")
-            if args.out is None:
-                print_expert_report(expert_report(args.expert, args.expert_episodes,
-                                                  args.engine, args.workers), args.expert_episodes)
-            else:  # the report of this expert alone, written
-                speed_report(args, Path(args.out))
+            speed_report(args, None if args.out is None else Path(args.out))
         else:
             evaluate(args)
     except CHECKPOINT_ERRORS as e:
