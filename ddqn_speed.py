@@ -64,14 +64,6 @@ SELECTOR_RECIPES = {
 that of the shipped selector of that kind."""
 
 
-def recipe_env(experts: str) -> EnvConfig:
-    """The selector's environment: the paper's 7x7 mixed layout, no auto-reset and no command
-    curriculum (the selector resets the robots and sets their commands itself), and the settings
-    of the kind's SELECTOR_RECIPES."""
-    return EnvConfig(tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False,
-                     command_curriculum=False, **SELECTOR_RECIPES[experts])
-
-
 @dataclass(frozen=True)
 class Args:
     """Train the speed selector with Double DQN over frozen PPO experts. The defaults are the
@@ -140,7 +132,7 @@ class Args:
     """Robots of the greedy choice report after training (on the training maps); 0 = none."""
     dry_run: bool = False
     """Check the flags and the run folder, print 'start', 'resume' or 'done' and exit."""
-    env: EnvConfig = field(default_factory=lambda: recipe_env("four"))
+    env: EnvConfig = field(default_factory=lambda: recipe("four").env)
     """The environment: the paper's 7x7 mixed layout; each episode's observation noise drawn
     between --env.noise-level-min and --env.noise-level x the experts' training noise."""
 
@@ -179,6 +171,11 @@ class Args:
         return OBS_SIZE + len(self.look_ahead_points)
 
     @property
+    def report_due(self) -> bool:
+        """The greedy choice report is still to write."""
+        return self.report_episodes > 0 and not (self.run_dir / "choices.md").is_file()
+
+    @property
     def run_dir(self) -> Path:
         if self.out_dir is not None:
             return Path(self.out_dir)
@@ -186,8 +183,12 @@ class Args:
 
 
 def recipe(experts: str) -> Args:
-    """The defaults of a selector kind: the Args of `python ddqn_speed.py --experts <experts>`."""
-    return Args(experts=experts, env=recipe_env(experts))
+    """The defaults of a selector kind, the Args of `python ddqn_speed.py --experts <experts>`:
+    the paper's 7x7 mixed layout, no auto-reset and no command curriculum (the selector resets
+    the robots and sets their commands itself), and the kind's SELECTOR_RECIPES."""
+    return Args(experts=experts, env=EnvConfig(
+        tier=3.5, terrain=TerrainConfig(layout="eval"), auto_reset=False,
+        command_curriculum=False, **SELECTOR_RECIPES[experts]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -507,10 +508,7 @@ def save_checkpoint(path: Path, args: Args, ts: TrainState, trained_over: list[d
 
 def read_checkpoint(path, args: Args, trained_over: list[dict]) -> dict:
     """The payload of a checkpoint this run can continue, else a one-line refusal."""
-    payload = run_lib.read_blob(path)
-    if payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path} is not a selector training checkpoint (format "
-                              f"{payload.get('format')!r}, expected {CHECKPOINT_FORMAT!r})")
+    payload = run_lib.read_checkpoint(path, CHECKPOINT_FORMAT)
     run_lib.refuse_other_settings(path, payload, args, HOST_FIELDS)
     if not same_experts(json.loads(payload["trained_over"]), trained_over):
         raise CheckpointError(f"cannot resume {path}: the experts in {args.expert_dir} are not the "
@@ -569,11 +567,9 @@ def train(args: Args) -> Path:
                      resume=command_line(resume),
                      then=f"evaluate: python evaluate.py --selector-{args.experts} "
                           f"{out / 'selector.msgpack'}") as run:
-        which = "four experts" if args.experts == "four" else f"the {args.speeds[0]} m/s expert"
-        print(f"DDQN selector over {which}: {args.num_envs} robots on {args.num_maps} maps (seeds "
-              f"{list(args.map_seeds)}), {args.iterations} iterations of "
-              f"{args.decisions_per_iteration} decisions ({steps_per_iter:,} env steps each), "
-              f"{args.updates_per_iteration} updates of {args.batch_size} per iteration "
+        print(f"DDQN selector over the experts of {args.speeds} m/s: {args.num_envs} robots on "
+              f"maps {list(args.map_seeds)}, {args.iterations} iterations of {steps_per_iter:,} "
+              f"env steps and {args.updates_per_iteration} updates of {args.batch_size} "
               f"({run_lib.machine()})", flush=True)
         env, env_params, _ = run.call(stacked_maps, args.env, args.map_seeds)
         init, train_iteration, greedy_choices = make_train(args, env)
@@ -633,41 +629,23 @@ def check_args(args: Args) -> None:
     if 0 < args.look_ahead_m < LOOK_AHEAD[0]:
         raise EnvError(f"--look-ahead-m {args.look_ahead_m:g} is shorter than the scan's spacing "
                        f"({LOOK_AHEAD[0]:g} m)")
-    if args.dry_run:  # refuses an unfinished selector.msgpack without its checkpoint
-        run_lib.dry_run_state(args.run_dir / "selector.msgpack", args.resume, args.iterations,
-                              report_due(args))
-        return
-    run_lib.check_run_folder(args.run_dir, args.resume, args.overwrite)
-
-
-def report_due(args: Args) -> bool:
-    return args.report_episodes > 0 and not (args.run_dir / "choices.md").is_file()
+    run_lib.check_run(args.run_dir / "selector.msgpack", args.resume, args.iterations,
+                      args.overwrite, args.dry_run, args.report_due)
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> Args:
     """tyro's parse (from the --experts kind's recipe), then every range and consistency check; a
     bad flag prints one line `error: ...` to stderr and exits 2, before any work or file."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    kind = "four"  # the last --experts, for the defaults; an unknown kind is tyro's to refuse
-    for flag, value in zip(argv, argv[1:] + [""]):
-        kind = flag.split("=", 1)[1] if flag.startswith("--experts=") else (
-            value if flag == "--experts" else kind)
+    kind = run_lib.last_value(argv, "--experts", "four")  # an unknown kind is tyro's to refuse
     default = recipe(kind if kind in SELECTOR_RECIPES else "four")
     return run_lib.parse_flags(Args, argv, check_args, default=default)
 
 
 def main(args: Args) -> None:
-    if args.dry_run:
-        print(run_lib.dry_run_state(args.run_dir / "selector.msgpack", args.resume,
-                                    args.iterations, report_due(args)))
-        return
-    try:
-        run_lib.check_accelerator(args.allow_cpu, "--num-envs 16 --num-maps 1 --iterations 4 "
-                                  "--updates-per-iteration 10 --batch-size 256")
-        train(args)
-    except (EnvError, terrain_lib.TerrainError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
+    run_lib.main(args, train, args.run_dir / "selector.msgpack", args.iterations,
+                 small="--num-envs 16 --num-maps 1 --iterations 4 --updates-per-iteration 10 "
+                 "--batch-size 256", extra_due=args.report_due)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -448,12 +447,7 @@ def save_checkpoint(path: Path, args: Args, ts: TrainState, meta: dict) -> None:
 
 def read_checkpoint(path, args: Args) -> dict:
     """A checkpoint's payload, refused unless this run can continue it (same tier, networks)."""
-    payload = run_lib.read_blob(path)
-    if payload.get("format") != CHECKPOINT_FORMAT:
-        what = ("an expert policy file, which holds no critic or optimiser: resume from the "
-                "checkpoint.msgpack of its run" if str(payload.get("format")).endswith("policy/1")
-                else f"of format {payload.get('format')!r}")
-        raise CheckpointError(f"cannot resume {path}: it is {what}")
+    payload = run_lib.read_checkpoint(path, CHECKPOINT_FORMAT)
     saved_net, net = json.loads(payload["net"]), net_description(args)
     diff = [f"{k}: {saved_net.get(k)} vs {v}" for k, v in net.items() if saved_net.get(k) != v]
     if abs(float(payload["tier"]) - args.speed) > 1e-6:
@@ -533,10 +527,8 @@ def check_args(args: Args) -> None:
                        "devices")
     if args.resume:
         read_checkpoint(args.resume, args)
-    if args.dry_run:  # refuses an unfinished policy.msgpack without its checkpoint
-        run_lib.dry_run_state(args.run_dir / "policy.msgpack", args.resume, args.num_iterations)
-        return
-    run_lib.check_run_folder(args.run_dir, args.resume, args.overwrite)
+    run_lib.check_run(args.run_dir / "policy.msgpack", args.resume, args.num_iterations,
+                      args.overwrite, args.dry_run)
 
 
 def parse_args(argv=None) -> Args:
@@ -546,16 +538,8 @@ def parse_args(argv=None) -> Args:
 
 
 def main(args: Args) -> None:
-    if args.dry_run:
-        print(run_lib.dry_run_state(args.run_dir / "policy.msgpack", args.resume,
-                                    args.num_iterations))
-        return
-    try:
-        run_lib.check_accelerator(args.allow_cpu, "--num-envs 64 --total-timesteps 100000")
-    except CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2)
-    train(args)
+    run_lib.main(args, train, args.run_dir / "policy.msgpack", args.num_iterations,
+                 small="--num-envs 64 --total-timesteps 100000")
 
 
 if __name__ == "__main__":

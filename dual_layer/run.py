@@ -63,6 +63,15 @@ def parse_flags(cls, argv: Optional[Sequence[str]] = None, check: Optional[Calla
     return args
 
 
+def last_value(argv: Sequence[str], flag: str, default: str) -> str:
+    """The value of the last `flag VALUE` or `flag=VALUE` in argv, else `default`."""
+    value = default
+    for arg, after in zip(argv, list(argv[1:]) + [default]):
+        value = arg.split("=", 1)[1] if arg.startswith(flag + "=") else (
+            after if arg == flag else value)
+    return value
+
+
 def _suppressed(cls, name: str) -> bool:
     hint = typing.get_type_hints(cls, include_extras=True)[name]
     return typing.get_origin(hint) is typing.Annotated and any(
@@ -259,6 +268,46 @@ def refuse_other_settings(path, payload: dict, args, host: Sequence[str]) -> Non
              if k not in now and k not in host]
     if diff:
         raise CheckpointError(f"cannot resume {path}: it was trained with " + ", ".join(diff))
+
+
+def read_checkpoint(path, fmt: str) -> dict:
+    """The payload of a trainer's checkpoint.msgpack of format `fmt`; anything else is refused in
+    one line (a policy or selector file by name: it holds no training state to go on from)."""
+    payload = read_blob(path)
+    found = str(payload.get("format"))
+    if found != fmt:
+        what = ("an expert policy file, which holds no critic or optimiser" if "-policy/" in found
+                else "a selector file, which holds no replay or optimiser" if "-selector/" in found
+                else f"of format {found!r}, not {fmt!r}")
+        raise CheckpointError(f"cannot resume {path}: it is {what}; resume from the "
+                              "checkpoint.msgpack of its run")
+    return payload
+
+
+def check_run(light: Path, resume: Optional[str], end: int, overwrite: bool, dry_run: bool,
+              extra_due: bool = False) -> None:
+    """A trainer's run-folder check: with --dry-run, that `dry_run_state` can tell what the
+    command would do; else that the run writes over nothing (`check_run_folder`)."""
+    if dry_run:
+        dry_run_state(light, resume, end, extra_due)
+    else:
+        check_run_folder(light.parent, resume, overwrite)
+
+
+def main(args, train: Callable, light: Path, end: int, small: str,
+         extra_due: bool = False) -> None:
+    """A trainer's `main`: with --dry-run print 'start', 'resume' or 'done' (`dry_run_state`);
+    else `train(args)` on an accelerator (`check_accelerator`: `small` are the flags of a run that
+    fits a CPU). A refusal is one line `error: ...` and exit 2."""
+    try:
+        if args.dry_run:
+            print(dry_run_state(light, args.resume, end, extra_due))
+            return
+        check_accelerator(args.allow_cpu, small)
+        train(args)
+    except (EnvError, TerrainError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def check_accelerator(allow_cpu: bool, small: str) -> None:

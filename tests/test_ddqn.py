@@ -499,7 +499,7 @@ def test_resume_refuses_other_settings_or_experts(ddqn_run, expert_dir, tmp_path
     retrained = [dict(f, sha256="0" * 64) if f["speed"] == 1.5 else f for f in files]
     with pytest.raises(CheckpointError, match="not the files it was trained over"):
         ddqn_speed.read_checkpoint(ckpt, ddqn_run.args, retrained)
-    with pytest.raises(CheckpointError, match="not a selector training checkpoint"):
+    with pytest.raises(CheckpointError, match="it is a selector file"):
         ddqn_speed.read_checkpoint(ddqn_run.out / "selector.msgpack", ddqn_run.args, files)
 
 

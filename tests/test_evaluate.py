@@ -624,14 +624,16 @@ def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, monkeyp
     monkeypatch.setattr(evaluate, "CROSSING_EPISODE_S", 4.0)
     experts = tmp_path / "experts"
     shutil.copytree(random_checkpoints / "experts", experts)
-    args = evaluate.parse_args(["--crossing", "--seeds", "1000", "1001", "--noise-seeds", "0",
+    # one map and two noise seeds, as test_rule_commands_end_to_end: the rule bound's rollout is
+    # that test's program (one compile in the run's cache)
+    args = evaluate.parse_args(["--crossing", "--seeds", "1000", "--noise-seeds", "0", "1",
                                 "--episodes", "1", "--expert-dir", str(experts)])
     found = evaluate.crossing_report(args, tmp_path / "out")
     data = json.loads((tmp_path / "out" / "crossing.json").read_text())
     assert data["experts"] == found["experts"] and list(found["experts"]) == [f"{s}" for s in TIERS]
     for cells in found["experts"].values():
         assert list(cells) == [routes.tile_class(*T.crossing_class(j)) for j in range(16)]
-        for c in cells.values():  # two maps, one noise seed: two tiles each
+        for c in cells.values():  # one map, two noise seeds: two tiles each
             assert c["tiles"] == 2 and c["falls"] + c["crossed"] <= 2
             assert c["falls_before_the_tile"] <= c["falls"]
             assert (c["mean_cross_s"] is None) == (c["crossed"] == 0)
@@ -643,7 +645,7 @@ def test_crossing_report_writes_its_tables(random_checkpoints, tmp_path, monkeyp
     assert bound["pairs"] == 2 and bound["verdict"] in ("ahead", "behind", "no order")
     assert bound["lead_m"] == pytest.approx(bound["rules"][bound["best"]]["mean_m"]
                                             - bound["rules"][bound["best_fixed"]]["mean_m"])
-    assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 1001 --episodes 1")
+    assert data["meta"]["command"].startswith("python evaluate.py --seeds 1000 --episodes 1")
     assert data["meta"]["handover_speed"] == 3.5 and data["meta"]["engine"]["engine"] == "mjx"
     assert data["meta"]["episode_s"] == 4.0
     assert data["meta"]["handover_reach_m"] == pytest.approx(1.4)
