@@ -7,6 +7,8 @@
     stops, a second exits at once), long jitted calls in a worker thread so that a signal is heard,
     log.csv and curve.png, and the provenance every file carries (`meta`).
   - `command_line`, `git_commit`, `machine`: what made a file, and on what.
+  - `main`, `check_run`, `read_checkpoint`: a trainer's entry point (--dry-run, the accelerator
+    check, one-line refusals), its run-folder check and its checkpoint's reader.
 """
 
 from __future__ import annotations
