@@ -275,12 +275,14 @@ def refuse_other_settings(path, payload: dict, args, host: Sequence[str]) -> Non
 def read_checkpoint(path, fmt: str) -> dict:
     """The payload of a trainer's checkpoint.msgpack of format `fmt`; anything else is refused in
     one line (a policy or selector file by name: it holds no training state to go on from)."""
+    from dual_layer.policy import POLICY_FORMAT, SELECTOR_FORMAT  # policy imports this module
+
     payload = read_blob(path)
-    found = str(payload.get("format"))
+    found = payload.get("format")
     if found != fmt:
-        what = ("an expert policy file, which holds no critic or optimiser" if "-policy/" in found
-                else "a selector file, which holds no replay or optimiser" if "-selector/" in found
-                else f"of format {found!r}, not {fmt!r}")
+        what = {POLICY_FORMAT: "an expert policy file, which holds no critic or optimiser",
+                SELECTOR_FORMAT: "a selector file, which holds no replay or optimiser"}.get(
+                    found, f"of format {found!r}, not {fmt!r}")
         raise CheckpointError(f"cannot resume {path}: it is {what}; resume from the "
                               "checkpoint.msgpack of its run")
     return payload
