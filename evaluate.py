@@ -45,7 +45,7 @@ terrain type and per tile class), figure4.png (training curves from the log.csv 
 checkpoints), figure5.png (frames rendered by dual_layer/render.py when an offscreen OpenGL is
 available, and speed and command along that route), speed_tracking.md/.json (--track-speed),
 crossing.md/.json (--crossing: each expert's falls and time on one tile of each class after a
-handover from 3.5 m/s, and the terrain-type rules' bound: can slowing down pay?).
+handover from 3.5 m/s, and the tile-class rules' bound: can slowing down pay?).
 Each table's header and json name the engine and its solver settings.
 
 A run repeats bit for bit on one machine, on a GPU too: this module turns on XLA's deterministic
@@ -86,7 +86,7 @@ from dual_layer.policy import (DECISION_STEPS, load_experts, load_policy,  # noq
 from dual_layer.render import render_frames  # noqa: E402
 from dual_layer.routes import (CHECKPOINT_ERRORS, EXPERT_DIR, PAPER_TABLE4,  # noqa: E402
                                SELECTOR_DIR, SELECTOR_FOUR, SELECTOR_SINGLE, MujocoEngine,
-                               Plan, check_chunks, check_difficulty, check_variants,
+                               Plan, bound_text, check_chunks, check_difficulty, check_variants,
                                difficulty_text, draw_tiles, engine_info, eval_env_config,
                                first_column_start, last_step, load_policies, md_head,
                                merge_seeds, own_terrain_start, paired_lead, paired_verdict,
@@ -145,7 +145,7 @@ class Args:
     crossing: bool = False
     """Instead of Table 4, the crossing report (crossing.md): whether slowing down can pay, from
     each expert's falls and time on one tile of each class after a handover from 3.5 m/s, and
-    the terrain-type rules' bound on Table 4's routes (CPU: about 20 minutes)."""
+    the tile-class rules' bound on Table 4's routes (CPU: about 20 minutes)."""
     track_speed: bool = False
     """Also report each of the four experts, as --expert does, into speed_tracking.md."""
     expert_episodes: int = 256
@@ -760,7 +760,7 @@ def crossing_report(args: Args, out: Path) -> dict:
     the first 0.4 s decision within reach of the tile (HANDOVER_SPEED x 0.4 s of its near edge)
     the expert under test drives it at its own speed command. Per expert and class: falls before
     the far edge per tile (the handover included), and the time from the near edge to the far
-    one. Then the rule bound: the terrain-type rules on Table 4's routes (routes.RULES), the
+    one. Then the rule bound: the tile-class rules on Table 4's routes (routes.RULES), the
     furthest against the furthest fixed command, paired over (map, noise seed). Both in the
     engine of --engine, one episode per noise seed."""
     t0 = time.time()
@@ -812,7 +812,7 @@ def crossing_report(args: Args, out: Path) -> dict:
                                       engine=args.engine, workers=args.workers,
                                       chunks=args.chunks)))
     meta = {"what": "falls and time per tile crossed after a handover, per expert and tile class; "
-                    "the terrain-type rules' bound", "seeds": list(args.seeds),
+                    "the tile-class rules' bound", "seeds": list(args.seeds),
             "noise_seeds": list(args.noise_seeds), "noise_level": args.noise_level,
             "difficulty": list(args.difficulty), "handover_speed": HANDOVER_SPEED,
             "handover_reach_m": reach, "episode_s": CROSSING_EPISODE_S, "engine": physics,
@@ -855,13 +855,9 @@ def crossing_text(table: dict, classes: list, verdict: dict, bound: dict, meta: 
               f"{t['own_falls']:.0%}), the 3.5 m/s expert on {verdict['fast_falls']:.0%} (target "
               f">= {t['fast_ratio']:g} x the own expert's): "
               + ("met." if verdict["met"] else "not met."), "",
-              f"Rule bound (Table 4's routes, the rules of scripts/rule_commands.py, which see "
-              f"the tile classes): the furthest terrain rule, '{bound['best']}', walks "
-              f"{bound['rules'][bound['best']]['mean_m']:.1f} m, the furthest fixed command, "
-              f"'{bound['best_fixed']}', {bound['rules'][bound['best_fixed']]['mean_m']:.1f} m: "
-              f"{bound['lead_m']:+.2f} +- {bound['se_m']:.2f} m over {bound['pairs']} (map, noise "
-              f"seed) pairs, {bound['verdict']}."
-              + ("" if bound["verdict"] == "ahead" else " No terrain-type rule is ahead; a "
+              "Rule bound (Table 4's routes, the rules of scripts/rule_commands.py, which see "
+              "the tile classes): " + bound_text(bound)
+              + ("" if bound["verdict"] == "ahead" else " No tile-class rule is ahead; a "
                  "selector, which also sees the robot's state, may still be (Table 4's paired "
                  "leads).")]
     return "\n".join(lines) + "\n"

@@ -14,7 +14,7 @@ bench/contact_slots.py.
     the markdown helpers of the tables;
   - `load_policies`, `run_methods`, `run_meta`: the experts and selectors a set of methods needs,
     their rollout on the evaluation maps per noise seed, and the provenance of a result;
-  - the terrain-type speed rules (`RULES`, `run_rules`, `rule_bound`) of
+  - the tile-class speed rules (`RULES`, `run_rules`, `rule_bound`) of
     scripts/rule_commands.py and evaluate.py --crossing;
   - the ground of an expert's own report (`report_env_config`, `own_terrain_start`,
     `first_column_start`);
@@ -217,7 +217,7 @@ def make_rollout(env: go1_env.Go1Env, plan: Plan, chunk_ticks: int,
 
     sels: {name: SelectorNet} of each of plan.selectors. command_rule(params, state) -> [maps, R]
     tier index, optional: where it is >= 0 it replaces the robot's command at each decision
-    (`scripts/rule_commands.py` drives robots by terrain type). engine: None = MJX, the whole
+    (`scripts/rule_commands.py` drives robots by tile class). engine: None = MJX, the whole
     chunk one compiled function; a MujocoEngine = plain MuJoCo, a host loop over the policy
     steps. Both run the same decisions (`decide`), the dual layer's hand-over and actions
     (`dual_layer_action`) and bookkeeping (`record`)."""
@@ -836,27 +836,39 @@ def run_meta(pol: Policies, methods, physics: dict, threads, t0: float, seeds: S
 
 
 # ----------------------------------------------------------------------------------------------
-# Terrain-type speed rules: what slowing down on some terrain could gain with these experts
+# Tile-class speed rules: what slowing down on some terrain could gain with these experts
 # ----------------------------------------------------------------------------------------------
 
-RULE_HARD = "stepping, 0.5 m/s row"
-"""A rule column of its own: stepping stones built from the 0.5 m/s row (the smallest stones and
-the widest, deepest gaps), where Table 4's breakdown finds most falls."""
-RULE_COLUMNS = list(TERRAIN_TYPES) + [RULE_HARD]
-_FAST = {name: 3 for name in RULE_COLUMNS}  # tier index 3 = 3.5 m/s everywhere
+RULE_COLUMNS = [TERRAIN_TYPES[terrain_lib.FLAT]] + [
+    tile_class(k, r) for k in terrain_lib.PAPER_TYPES for r in range(len(TIERS))]
+"""What a rule sees: the flat border, or a tile class (its type x the Table 2 row it came from)."""
+_HARD_ROWS = (TIERS.index(0.5), TIERS.index(1.5))  # the rows where the 3.5 m/s expert falls most
+_PYRAMIDS_STONES = (terrain_lib.CONCAVE, terrain_lib.CONVEX, terrain_lib.STEPPING)
+
+
+def _rule(tier, flat: int = TIERS.index(3.5)) -> dict:
+    """A rule's tier index per column: tier(type, row index) on each tile class, `flat` on the
+    border."""
+    return {RULE_COLUMNS[0]: flat, **{tile_class(k, r): int(tier(k, r))
+                                      for k in terrain_lib.PAPER_TYPES for r in range(len(TIERS))}}
+
+
 RULE_METHOD5 = "the 2.5 m/s expert commanded 3.5 m/s everywhere (method 5's expert, no selector)"
 RULES = {
-    "3.5 m/s everywhere (method 4's commands)": _FAST,
-    RULE_METHOD5: _FAST,
-    "2.5 m/s on stepping stones": {**_FAST, "stepping": 2, RULE_HARD: 2},
-    "1.5 m/s on stepping stones": {**_FAST, "stepping": 1, RULE_HARD: 1},
-    "0.5 m/s on stepping stones (a handover from 3.5 m/s at each stone tile)":
-        {**_FAST, "stepping": 0, RULE_HARD: 0},
-    "1.5 m/s on the 0.5 m/s row's stepping stones only": {**_FAST, RULE_HARD: 1},
-    "0.5 m/s on the 0.5 m/s row's stepping stones only": {**_FAST, RULE_HARD: 0},
+    "3.5 m/s everywhere (method 4's commands)": _rule(lambda k, r: 3),
+    RULE_METHOD5: _rule(lambda k, r: 3),
+    "2.5 m/s on stepping stones": _rule(lambda k, r: 2 if k == terrain_lib.STEPPING else 3),
+    "1.5 m/s on stepping stones": _rule(lambda k, r: 1 if k == terrain_lib.STEPPING else 3),
+    "1.5 m/s on the 0.5 m/s row's stepping stones only":
+        _rule(lambda k, r: 1 if (k, r) == (terrain_lib.STEPPING, 0) else 3),
     "2.5 m/s on stepping stones and pyramids":
-        {**_FAST, "stepping": 2, RULE_HARD: 2, "concave": 2, "convex": 2},
-    "2.5 m/s everywhere (method 3's commands)": {name: 2 for name in RULE_COLUMNS},
+        _rule(lambda k, r: 2 if k in _PYRAMIDS_STONES else 3),
+    "2.5 m/s on the 0.5 and 1.5 m/s rows' stepping stones and pyramids":
+        _rule(lambda k, r: 2 if k in _PYRAMIDS_STONES and r in _HARD_ROWS else 3),
+    "2.5 m/s on the 0.5 and 1.5 m/s rows' tiles": _rule(lambda k, r: 2 if r in _HARD_ROWS else 3),
+    "each tile at its own Table 2 row's speed (the ground each expert trained on)":
+        _rule(lambda k, r: r),
+    "2.5 m/s everywhere (method 3's commands)": _rule(lambda k, r: 2, flat=2),
 }
 """Speed rules: the tier index (into TIERS) of each rule column. Every 0.4 s a robot looks up the
 column under it and `ahead` metres in front and takes the slower tier of the two; the tier's
@@ -873,15 +885,15 @@ def uniform_rule(name: str) -> bool:
 
 def rule_columns(env, terrains):
     """column_under(params, xy [maps, R, 2]) -> [maps, R]: the rule column (RULE_COLUMNS) of the
-    tile under each point of map k = terrains[k]: its type, or RULE_HARD for stepping stones of
-    the 0.5 m/s row; the border counts as flat. It is Go1Env.tile_type_under on a copy of the
-    params whose tile types are these columns."""
+    tile under each point of map k = terrains[k]: its tile class; the border counts as flat. It
+    is Go1Env.tile_type_under on a copy of the params whose tile types are these columns."""
     kinds = np.stack([t.tile_types for t in terrains])  # [maps, tx, ty]
     rows = np.stack([t.tile_tiers for t in terrains])
-    hard = (kinds == terrain_lib.STEPPING) & (rows == TIERS.index(0.5))
-    columns = jnp.asarray(np.where(hard, RULE_COLUMNS.index(RULE_HARD), kinds))
+    index = {(k, r): RULE_COLUMNS.index(tile_class(k, r))
+             for k in terrain_lib.PAPER_TYPES for r in range(len(TIERS))}
+    columns = np.vectorize(lambda k, r: index.get((k, r), 0))(kinds, rows)  # 0: flat
     type_under = over_maps(env.tile_type_under, (None, 0))
-    return lambda params, xy: type_under(params.replace(tile_types=columns), xy)
+    return lambda params, xy: type_under(params.replace(tile_types=jnp.asarray(columns)), xy)
 
 
 def run_rules(experts: Experts, seeds: Sequence[int], episodes: int, noise_seeds: Sequence[int],
@@ -939,6 +951,17 @@ def rule_bound(runs: list[dict]) -> dict:
     lead, se, pairs = paired_lead(dist[best], dist[fixed])
     return {"rules": rules, "best": best, "best_fixed": fixed, "lead_m": lead, "se_m": se,
             "pairs": pairs, "verdict": paired_verdict(lead, se)}
+
+
+def bound_text(bound: dict) -> str:
+    """rule_bound's verdict as one sentence: the furthest tile-class rule against the furthest
+    fixed command, paired."""
+    rules = bound["rules"]
+    return (f"the furthest tile-class rule, '{bound['best']}', walks "
+            f"{rules[bound['best']]['mean_m']:.1f} m, the furthest fixed command, "
+            f"'{bound['best_fixed']}', {rules[bound['best_fixed']]['mean_m']:.1f} m: "
+            f"{bound['lead_m']:+.2f} +- {bound['se_m']:.2f} m over {bound['pairs']} (map, noise "
+            f"seed) pairs, {bound['verdict']}.")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@
 #   ablation  python scripts/ablation.py                                    -> results/ablation/
 #   crossing  python evaluate.py --crossing                                 -> results/crossing.md
 #   crossing_mujoco  python evaluate.py --crossing --engine mujoco          -> results/mujoco/
+#   rules     python scripts/rule_commands.py --out results/rules           -> results/rules/
 # table4 and mujoco are the README's commands, methods 1-6, so that a user's run of either
 # writes the same rows (a robot's float rounding depends on the batch it runs in, and so, through
 # the falls it decides, on which methods share that batch). Every part after them adds
@@ -22,18 +23,19 @@
 # results/README.md from every results file's meta. results/gpu/ holds GPU runs and
 # results/hard_ground/ the hard-ground recipe's, which this script does not write (their
 # commands: their meta).
-#   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all ten, in this order)
+#   usage: scripts/make_results.sh [--list] [PART ...]     (no PART: all eleven, in this order)
 # --list prints the commands and runs nothing. The parts run one after another; each writes its
 # own files when it ends, so a part that fails leaves the others' files as they are: the script
 # stops there (exit 1, naming the part) and `scripts/make_results.sh PART ...` runs the rest.
 # Each table's json records its command, commit, date, machine and wall time. On a 2-core CPU
-# the ten parts take about two and a half hours, most of it the experts' reports and the crossings.
+# the eleven parts take about two and three quarter hours, most of it the experts' reports and
+# the crossings.
 # Exit status: 0 done; 1 a part failed; 2 bad input (nothing run).
 # Variables: PYTHON, the interpreter (default python3).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
-ALL="table4 mujoco variants variants_mujoco noise0 full seeds ablation crossing crossing_mujoco"
+ALL="table4 mujoco variants variants_mujoco noise0 full seeds ablation crossing crossing_mujoco rules"
 
 list=0; parts=()
 for a in "$@"; do
@@ -61,6 +63,7 @@ command_of() {  # the part's command, or nothing for a variants part without var
     ablation) echo "scripts/ablation.py$with_variants" ;;
     crossing) echo "evaluate.py --crossing" ;;
     crossing_mujoco) echo "evaluate.py --crossing --engine mujoco" ;;
+    rules) echo "scripts/rule_commands.py --out results/rules" ;;
   esac
   return 0
 }

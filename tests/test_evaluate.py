@@ -851,7 +851,7 @@ def test_expert_flag_prints_one_experts_report(monkeypatch, tmp_path, capsys):
     assert e.value.code == 1 and "missing expert" in capsys.readouterr().err
 
 
-# -- scripts/rule_commands.py: terrain-type rules in place of the selector ------------------
+# -- scripts/rule_commands.py: tile-class rules in place of the selector ------------------
 
 def _rule_commands():
     sys.path.insert(0, str(ROOT / "scripts"))
@@ -869,7 +869,7 @@ def test_rule_commands_refuses_bad_input(argv, capsys):
     assert e.value.code == 2 and len(err) == 1 and err[0].startswith(f"error: {argv[0]} ")
 
 
-def test_rule_columns_single_out_the_hardest_stepping_stones():
+def test_rule_columns_are_the_tile_classes():
     cfg = routes.eval_env_config()
     env, params, terrains = routes.stacked_maps(cfg, (1000, 1001))
     # on each map, the centre of every tile, then a point on the border
@@ -877,10 +877,12 @@ def test_rule_columns_single_out_the_hardest_stepping_stones():
     cols = np.asarray(routes.rule_columns(env, terrains)(params, jnp.asarray(np.stack(centres))))
     for k, t in enumerate(terrains):
         kinds, rows = t.tile_types.ravel(), t.tile_tiers.ravel()
-        hard = (kinds == T.STEPPING) & (rows == TIERS.index(0.5))
-        assert hard.any() and ((kinds == T.STEPPING) & ~hard).any()  # both kinds of stones
-        expected = np.where(hard, routes.RULE_COLUMNS.index(routes.RULE_HARD), kinds)
-        assert cols[k, :-1].tolist() == expected.tolist() and cols[k, -1] == T.FLAT
+        expected = [routes.RULE_COLUMNS.index(routes.tile_class(*c)) for c in zip(kinds, rows)]
+        assert cols[k, :-1].tolist() == expected and routes.RULE_COLUMNS[cols[k, -1]] == "flat"
+        assert len(set(expected)) > 8  # the maps hold many classes, each its own column
+    # a rule sees the row: the 0.5 m/s row's stones and the 3.5 m/s row's are different columns
+    rule = routes.RULES["1.5 m/s on the 0.5 m/s row's stepping stones only"]
+    assert rule[routes.tile_class(T.STEPPING, 0)] == 1 and rule[routes.tile_class(T.STEPPING, 3)] == 3
 
 
 def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
@@ -890,8 +892,15 @@ def test_rule_commands_end_to_end(random_checkpoints, tmp_path):
     experts = tmp_path / "experts"
     shutil.copytree(random_checkpoints / "experts", experts)
     write_bent_expert(experts / "2.5" / "policy.msgpack", experts / "2.5" / "policy.msgpack")
-    out = rc.run(rc.Args(seeds=(1000,), routes=1, noise_seeds=(0, 1), expert_dir=str(experts)))
+    out = rc.run(rc.Args(seeds=(1000,), routes=1, noise_seeds=(0, 1), expert_dir=str(experts),
+                         out=str(tmp_path / "rules")))
     assert list(out) == list(rc.RULES)
+    saved = json.loads((tmp_path / "rules" / "rule_commands.json").read_text())
+    assert list(saved["rules"]) == list(out) and saved["bound"]["pairs"] == 2
+    assert saved["meta"]["command"].endswith(f"--out {tmp_path / 'rules'}")
+    assert saved["rules"][list(out)[-1]]["speed_m_s"] == {c: 2.5 for c in routes.RULE_COLUMNS}
+    table = (tmp_path / "rules" / "rule_commands.md").read_text()
+    assert all(f"| {name} |" in table for name in out)
     for r in out.values():  # two noise seeds: two episodes of the one route
         assert r["routes"] == 2 and 0 <= r["falls"] <= 2 and r["pairs"] == 2
         assert -5.0 < r["mean_m"] < 35.0  # no faster than the fastest tier

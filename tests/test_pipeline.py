@@ -221,14 +221,18 @@ def test_make_results_lists_commands_evaluate_accepts():
     lines = r.stdout.splitlines()
     assert [line.split(":")[0] for line in lines] == [
         "table4", "mujoco", "variants", "variants_mujoco", "noise0", "full", "seeds", "ablation",
-        "crossing", "crossing_mujoco"]
+        "crossing", "crossing_mujoco", "rules"]
     installed = installed_variants(REPO / "assets" / "selectors")
     assert installed  # the shipped look/ and all/
     outs = set()
     ablation = load_script("scripts/ablation.py")
+    rules = load_script("scripts/rule_commands.py")
     for line in lines:
         part = line.split(":")[0]
         script, *flags = line.split(": python ")[1].split()
+        if script == "scripts/rule_commands.py":  # the experts alone, into its --out
+            outs.add((Path(rules.parse_args(flags).out), False))
+            continue
         module = {"evaluate.py": evaluate, "scripts/ablation.py": ablation}[script]
         args = module.parse_args(flags)
         crossing = getattr(args, "crossing", False)  # the experts alone: no selector rows
@@ -237,7 +241,7 @@ def test_make_results_lists_commands_evaluate_accepts():
         plain = crossing or part in ("table4", "mujoco")
         assert args.variants == (() if plain else installed), part
         outs.add((module.out_dir(args), crossing))  # crossing.md beside table4.md
-    assert len(outs) == 10  # no two parts write the same files
+    assert len(outs) == 11  # no two parts write the same files
     assert make_results("--list", "mujoco").stdout.splitlines() == [lines[1]]
 
 
@@ -265,7 +269,7 @@ def test_make_results_refuses_an_unknown_part():
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.splitlines() == ["error: unknown part 'table'; the parts are: table4 mujoco "
                                      "variants variants_mujoco noise0 full seeds ablation "
-                                     "crossing crossing_mujoco (and --list)"]
+                                     "crossing crossing_mujoco rules (and --list)"]
 
 
 def test_make_results_stops_at_a_failing_part(tmp_path):
