@@ -517,19 +517,14 @@ def read_checkpoint(path, args: Args, trained_over: list[dict]) -> dict:
 
 
 def restore(payload: dict, envstate: Path, init_ts: TrainState, env_params) -> TrainState:
-    """init_ts (a fresh init of the same run) with the checkpoint's state put in. The robots are
-    envstate's when it holds this iteration's, else init_ts's: every iteration ends every
-    episode, so they only lose their reset draws."""
-    names = SAVED + (("replay",) if "replay" in payload else ())
+    """init_ts (a fresh init of the same run) with the checkpoint's state put in. The robots and
+    their episode returns are envstate's when it holds this iteration's, else init_ts's: every
+    iteration ends every episode, so they only lose their reset draws."""
     if "replay" not in payload:
         print("note: the checkpoint holds no replay buffer (too large to save); it refills")
     expand = jax.vmap(go1_env.expand_state)  # [M, N/M, ...] robots of M maps
-    ts, robots = run_lib.restore(init_ts, payload, names, envstate,
-                                 lambda c: expand(env_params, jax.tree.map(jnp.asarray, c)))
-    if robots is not None:
-        ts = ts.replace(ep_return=jax.device_put(np.asarray(robots["ep_return"], np.float32),
-                                                 init_ts.ep_return.sharding))
-    return ts
+    return run_lib.restore(init_ts, payload, SAVED + ("replay",), envstate,
+                           lambda c: expand(env_params, jax.tree.map(jnp.asarray, c)))[0]
 
 
 # ----------------------------------------------------------------------------------------------

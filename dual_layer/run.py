@@ -221,8 +221,9 @@ def read_robots(envstate_path: Path, iteration: int, robots: int) -> Optional[di
 def restore(init_ts, payload: dict, names: Sequence[str], envstate_path: Path,
             expand: Callable[[dict], object]):
     """A trainer's train state from its checkpoint: init_ts (a fresh one of the same run) with
-    the checkpoint's fields `names` put in, and its robots `expand(envstate)` if envstate_path
-    holds those of this iteration (else they start init_ts's fresh episodes), every leaf typed and
+    those of the checkpoint's fields `names` that it holds put in, and, if envstate_path holds
+    the robots of this iteration, `expand(envstate["state"])` and envstate's other arrays in the
+    fields of their names (else the robots start init_ts's fresh episodes); every leaf typed and
     placed as init_ts's, so that the compiled iteration takes it as it takes a fresh state.
     Returns the state and the envstate payload (None without one)."""
     robots = read_robots(envstate_path, int(payload["iteration"]),
@@ -232,9 +233,10 @@ def restore(init_ts, payload: dict, names: Sequence[str], envstate_path: Path,
         print(f"note: no envstate.msgpack of this iteration and robot count beside the checkpoint "
               f"({envstate_path}); the robots start fresh episodes")
     else:
-        ts = ts.replace(env_state=expand(robots["state"]))
+        extra = {k: v for k, v in robots.items() if k not in ("format", "iteration", "state")}
+        ts = ts.replace(env_state=expand(robots["state"]), **extra)
     fs = serialization.from_state_dict
-    ts = ts.replace(**{n: fs(getattr(ts, n), payload[n]) for n in names})
+    ts = ts.replace(**{n: fs(getattr(ts, n), payload[n]) for n in names if n in payload})
     return jax.tree.map(lambda x, ref: jax.device_put(np.asarray(x, ref.dtype), ref.sharding),
                         ts, init_ts), robots
 
